@@ -70,8 +70,9 @@ def test_inactive_modules_get_exactly_zero_gradient():
     for mask in (mask_with(net, active), mask_with(net, active).expand(BATCH, -1)):
         net.zero_grad()
         net(obs, task, mask).pow(2).sum().backward()
-        weight_grad = net.module_weight.grad.view(net.total_modules, -1)
-        bias_grad = net.module_bias.grad.view(net.total_modules, -1)
+        # a layer the sparse pass never touched has no gradient at all: zero
+        weight_grad = th.cat([th.zeros_like(w) if w.grad is None else w.grad for w in net.module_weights]).flatten(1)
+        bias_grad = th.cat([th.zeros_like(b) if b.grad is None else b.grad for b in net.module_biases])
         for module in range(net.total_modules):
             if module in active:
                 assert weight_grad[module].abs().sum() > 0
@@ -99,7 +100,7 @@ def test_empty_first_layer_forwards_the_encoding():
     obs, task = make_inputs()
     stream, _, _ = net.routing(obs, task)
     out = net(obs, task, mask_with(net, [3]))  # only module 1 of layer 1
-    expected = th.relu(th.relu(stream) @ net.module_weight[1, 1].T + net.module_bias[1, 1])
+    expected = th.relu(th.relu(stream) @ net.module_weights[1][1].T + net.module_biases[1][1])
     assert th.allclose(out, expected)
 
 

@@ -73,10 +73,16 @@ class SoftModularNet(nn.Module):
         self.routing_heads = nn.ModuleList([nn.Linear(routing_width, m * m) for _ in range(num_layers - 1)])
         self.routing_heads.append(nn.Linear(routing_width, m))  # final mixing weights over the last layer
         self.routing_conditions = nn.ModuleList([nn.Linear(i * m * m, routing_width) for i in range(1, num_layers)])
-        # Modules: stacked weights (L, M, out, in) so any subset can be gathered in one call
+        # Modules: one stacked (M, out, in) weight per layer, so a layer's modules run in one batched call and
+        # any subset can be gathered; one parameter per layer (not one (L, M, out, in) tensor) keeps the
+        # backward pass from filling and summing a full-size gradient for every layer it indexes
         bound = 1.0 / width**0.5
-        self.module_weight = nn.Parameter(th.empty(num_layers, m, width, width).uniform_(-bound, bound))
-        self.module_bias = nn.Parameter(th.empty(num_layers, m, width).uniform_(-bound, bound))
+        self.module_weights = nn.ParameterList(
+            [nn.Parameter(th.empty(m, width, width).uniform_(-bound, bound)) for _ in range(num_layers)]
+        )
+        self.module_biases = nn.ParameterList(
+            [nn.Parameter(th.empty(m, width).uniform_(-bound, bound)) for _ in range(num_layers)]
+        )
         self.output_layer = nn.Linear(width, self.output_dim) if output_dim is not None else nn.Identity()
 
     @property
@@ -171,28 +177,36 @@ class SoftModularNet(nn.Module):
     def _sparse_forward(
         self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor, mask: th.Tensor
     ) -> th.Tensor:
-        """One mask for the batch: compute the selected modules only (bypassing layers with none)."""
+        """
+        One mask for the batch: compute the selected modules only (bypassing layers with none).
+
+        Routing rows are renormalised only where some sources are inactive (a softmax row over all sources
+        already sums to one), and full layers skip the row selection: the full-mask training pass does no more
+        work than soft modularization itself.
+        """
         layer_mask = mask.view(self.num_layers, self.num_modules).bool()
         sources = stream.unsqueeze(1)  # the first layer's single source: ReLU(f(s))
         source_index: th.Tensor | None = None  # active source slots of the previous layer (None: all)
         for layer in range(self.num_layers):
             selected = layer_mask[layer].nonzero().squeeze(-1)
-            bypass = selected.numel() == 0
-            targets = th.arange(self.num_modules, device=mask.device) if bypass else selected
+            count = selected.numel()
             if layer == 0:
-                inputs = sources.expand(-1, targets.numel(), -1)
+                inputs = sources.expand(-1, count if count > 0 else self.num_modules, -1)
             else:
-                weights = probs[layer - 1][:, targets]
+                weights = probs[layer - 1] if count in (0, self.num_modules) else probs[layer - 1][:, selected]
                 if source_index is not None:
                     weights = weights[:, :, source_index]
-                weights = weights / weights.sum(-1, keepdim=True)
+                    weights = weights / weights.sum(-1, keepdim=True)
                 inputs = F.relu(th.bmm(weights, sources))
-            if bypass:
+            if count == 0:  # bypassed layer: its M slots pass their inputs on
                 sources, source_index = inputs, None
             else:
-                sources, source_index = self._run_modules(layer, selected, inputs), selected
-        last_weights = final_weights if source_index is None else final_weights[:, source_index]
-        last_weights = last_weights / last_weights.sum(-1, keepdim=True)
+                sources = self._run_modules(layer, selected, inputs)
+                source_index = None if count == self.num_modules else selected
+        last_weights = final_weights
+        if source_index is not None:
+            last_weights = final_weights[:, source_index]
+            last_weights = last_weights / last_weights.sum(-1, keepdim=True)
         return F.relu(th.bmm(last_weights.unsqueeze(1), sources).squeeze(1))
 
     def _run_modules(self, layer: int, selected: th.Tensor, inputs: th.Tensor) -> th.Tensor:
@@ -212,12 +226,13 @@ class SoftModularNet(nn.Module):
         """
         if selected.numel() == self.num_modules or inputs.is_cuda:
             full = selected.numel() == self.num_modules
-            weight = self.module_weight[layer] if full else self.module_weight[layer].index_select(0, selected)
-            bias = self.module_bias[layer] if full else self.module_bias[layer].index_select(0, selected)
+            weight, bias = self.module_weights[layer], self.module_biases[layer]
+            if not full:
+                weight, bias = weight.index_select(0, selected), bias.index_select(0, selected)
             # (K_l, B, in) x (K_l, in, out) -> (K_l, B, out)
             return th.baddbmm(bias.unsqueeze(1), inputs.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
         outputs = [
-            F.linear(inputs[:, slot], self.module_weight[layer, module], self.module_bias[layer, module])
+            F.linear(inputs[:, slot], self.module_weights[layer][module], self.module_biases[layer][module])
             for slot, module in enumerate(selected.tolist())
         ]
         return th.stack(outputs, dim=1)
@@ -236,7 +251,7 @@ class SoftModularNet(nn.Module):
             else:
                 inputs = F.relu(self._mix(probs[layer - 1], sources, active))
             # (B, M, in) x (M, out, in) -> (B, M, out)
-            outputs = th.einsum("bmi,moi->bmo", inputs, self.module_weight[layer]) + self.module_bias[layer]
+            outputs = th.einsum("bmi,moi->bmo", inputs, self.module_weights[layer]) + self.module_biases[layer]
             bypass = layer_mask[:, layer].sum(-1, keepdim=True) == 0  # (B, 1)
             sources = th.where(bypass.unsqueeze(-1), inputs, outputs)
             active = th.where(bypass, th.ones_like(active), layer_mask[:, layer])
@@ -264,7 +279,8 @@ class SoftModularNet(nn.Module):
 
     def param_bytes(self, mask: th.Tensor | None = None) -> int:
         """Bytes of weights one forward pass with this mask reads (the selected modules and every shared layer)."""
-        per_module = (self.module_weight[0, 0].numel() + self.module_bias[0, 0].numel()) * self.module_weight.element_size()
+        weight, bias = self.module_weights[0], self.module_biases[0]
+        per_module = (weight[0].numel() + bias[0].numel()) * weight.element_size()
         shared = sum(p.numel() * p.element_size() for name, p in self.named_parameters() if not name.startswith("module_"))
         return shared + per_module * sum(self._layer_counts(mask))
 
