@@ -25,7 +25,13 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_modec.modec.distillation import one_step_selector_losses
-from sb3_modec.modec.ims_training import discounted_returns, leave_one_out_advantages, reptile_step, selection_rewards
+from sb3_modec.modec.ims_training import (
+    discounted_returns,
+    leave_one_out_advantages,
+    reference_actions,
+    reptile_step,
+    selection_rewards,
+)
 from sb3_modec.nets.masks import module_budget
 
 if TYPE_CHECKING:
@@ -96,7 +102,8 @@ class MoDeCPhaseCallback(BaseCallback):
         k = module_budget(obs["budget"], policy.total_modules).repeat_interleave(samples, dim=0)
         with th.no_grad():
             _, picks, prefixes = policy.ims_selector.select(observation, task, k, deterministic=False)
-        rewards, final_distance = selection_rewards(policy.actor, policy.pretrained_actor, observation, task, prefixes, k)
+        target = reference_actions(policy.pretrained_actor, observation, task)
+        rewards, final_distance = selection_rewards(policy.actor, target, observation, task, prefixes, k)
         returns = discounted_returns(rewards, model.ims_gamma).view(-1, samples, rewards.shape[1])
         advantages = leave_one_out_advantages(returns).flatten(0, 1)
         valid = picks >= 0
@@ -110,6 +117,7 @@ class MoDeCPhaseCallback(BaseCallback):
             pick=picks[rows],
             advantages=advantages[rows],
             prefix=prefixes[rows],
+            target=target[rows[0]],
         )
         self.logger.record_mean("joint/dist_k", final_distance.mean().item())
         self.logger.record_mean("joint/selector_reward", rewards.sum(dim=1).mean().item())

@@ -37,6 +37,26 @@ def test_iterative_selection_has_exactly_k_distinct_picks(deterministic):
     assert th.equal(prefixes[th.arange(BATCH), k - 1], masks)
 
 
+def test_log_prob_is_a_distribution_over_unchosen_modules_that_sampling_follows():
+    th.manual_seed(0)
+    selector = IterativeModuleSelector(OBS_DIM, NUM_TASKS, N, hidden=[16])
+    observation, task, k = inputs(1)
+    chosen = th.zeros(1, N)
+    chosen[0, [2, 5]] = 1
+    with th.no_grad():
+        probs = th.cat([selector.log_prob(observation, task, k, chosen, th.tensor([j])).exp() for j in range(N)])
+    assert th.allclose(probs.sum(), th.tensor(1.0)) and th.all(probs[[2, 5]] == 0)
+    # the first pick of select() (from no module chosen) is a draw from log_prob's categorical
+    none_chosen = th.zeros(1, N)
+    with th.no_grad():
+        first = th.cat([selector.log_prob(observation, task, k, none_chosen, th.tensor([j])).exp() for j in range(N)])
+        draws = 20_000
+        one = th.ones(draws, dtype=th.long)
+        _, picks, _ = selector.select(observation.expand(draws, -1), task.expand(draws, -1), one, deterministic=False)
+    frequencies = th.bincount(picks[:, 0], minlength=N).float() / picks.shape[0]
+    assert th.allclose(frequencies, first, atol=0.015)
+
+
 def test_one_step_selection_has_exactly_k_ones_and_straight_through_gradient():
     th.manual_seed(0)
     selector = OneStepModuleSelector(OBS_DIM, NUM_TASKS, N)
@@ -68,7 +88,7 @@ def test_discounted_returns_and_leave_one_out():
 
 
 def test_selection_buffer_is_a_fifo():
-    buffer = SelectionBuffer(4, OBS_DIM, NUM_TASKS, N, th.device("cpu"))
+    buffer = SelectionBuffer(4, OBS_DIM, NUM_TASKS, N, 2, th.device("cpu"))
     for start in (0, 3):
         picks = th.arange(start, start + 3)
         buffer.add(
@@ -79,6 +99,7 @@ def test_selection_buffer_is_a_fifo():
             pick=picks,
             advantages=th.zeros(3),
             prefix=th.zeros(3, N),
+            target=th.zeros(3, 2),
         )
     assert len(buffer) == 4
     assert sorted(buffer.pick.tolist()) == [2, 3, 4, 5]  # the oldest two were overwritten
@@ -127,10 +148,10 @@ def test_reinforce_raises_the_probability_of_advantaged_picks():
         pick=th.full((32,), 3),
         advantages=th.ones(32),
     )
-    before = selector.distribution(observation, task, k, th.zeros(32, N)).probs[:, 3].mean()
+    before = selector.log_prob(observation, task, k, th.zeros(32, N), th.full((32,), 3)).exp().mean()
     optimizer = th.optim.SGD(selector.parameters(), lr=0.5)
     optimizer.zero_grad()
     reinforce_loss(selector, batch).backward()
     optimizer.step()
-    after = selector.distribution(observation, task, k, th.zeros(32, N)).probs[:, 3].mean()
+    after = selector.log_prob(observation, task, k, th.zeros(32, N), th.full((32,), 3)).exp().mean()
     assert after > before

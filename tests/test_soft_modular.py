@@ -100,7 +100,7 @@ def test_empty_first_layer_forwards_the_encoding():
     obs, task = make_inputs()
     stream, _, _ = net.routing(obs, task)
     out = net(obs, task, mask_with(net, [3]))  # only module 1 of layer 1
-    expected = th.relu(th.relu(stream) @ net.module_weights[1][1].T + net.module_biases[1][1])
+    expected = th.relu(th.relu(stream) @ net.module_weights[1][1] + net.module_biases[1][1])
     assert th.allclose(out, expected)
 
 

@@ -29,6 +29,54 @@ from sb3_modec.modec.policies import MoDeCActor
 from sb3_modec.nets.selectors import IterativeModuleSelector
 
 
+def reference_actions(reference: MoDeCActor, observation: th.Tensor, task: th.Tensor) -> th.Tensor:
+    """
+    Full-mask deterministic actions of the reference actor (no gradient): the target of Dist and of L_RG.
+
+    :param reference: The frozen pre-trained actor bar-pi_base
+    :param observation: (B, obs) states
+    :param task: (B, tasks) task one-hots
+    :return: (B, action_dim) actions
+    """
+    with th.no_grad():
+        return reference.deterministic_action({"observation": observation, "task": task})
+
+
+def masked_action_distances(
+    actor: MoDeCActor,
+    target: th.Tensor,
+    observation: th.Tensor,
+    task: th.Tensor,
+    masks: th.Tensor,
+    valid: th.Tensor | None = None,
+) -> th.Tensor:
+    """
+    Dist(m) = || target - pi_base(s, task, m) || for a stack of masks per state (no gradient).
+
+    :param actor: The base actor pi_base, run with the masks
+    :param target: (B, action_dim) target actions (see :func:`reference_actions`)
+    :param observation: (B, obs) states
+    :param task: (B, tasks) task one-hots
+    :param masks: (B, S, N) masks, S per state
+    :param valid: Optional (B, S) bool: only these (state, mask) pairs are run, the others get distance 0
+    :return: (B, S) distances
+    """
+    batch_size, steps, _ = masks.shape
+    rows, columns = (
+        valid.nonzero(as_tuple=True)
+        if valid is not None
+        else (
+            th.arange(batch_size, device=masks.device).repeat_interleave(steps),
+            th.arange(steps, device=masks.device).repeat(batch_size),
+        )
+    )
+    with th.no_grad():
+        masked = actor.deterministic_action({"observation": observation[rows], "task": task[rows]}, masks[rows, columns])
+    distances = th.zeros(batch_size, steps, device=masks.device)
+    distances[rows, columns] = (masked - target[rows]).norm(dim=-1)
+    return distances
+
+
 def action_distances(
     actor: MoDeCActor, reference: MoDeCActor, observation: th.Tensor, task: th.Tensor, masks: th.Tensor
 ) -> th.Tensor:
@@ -42,38 +90,29 @@ def action_distances(
     :param masks: (B, S, N) masks, S per state
     :return: (B, S) distances
     """
-    batch_size, steps, total = masks.shape
-    with th.no_grad():
-        full = reference.deterministic_action({"observation": observation, "task": task})
-        repeated = {
-            "observation": observation.repeat_interleave(steps, dim=0),
-            "task": task.repeat_interleave(steps, dim=0),
-        }
-        masked = actor.deterministic_action(repeated, masks.reshape(batch_size * steps, total))
-    return (masked.view(batch_size, steps, -1) - full.unsqueeze(1)).norm(dim=-1)
+    return masked_action_distances(actor, reference_actions(reference, observation, task), observation, task, masks)
 
 
 def selection_rewards(
-    actor: MoDeCActor, reference: MoDeCActor, observation: th.Tensor, task: th.Tensor, prefixes: th.Tensor, k: th.Tensor
+    actor: MoDeCActor, target: th.Tensor, observation: th.Tensor, task: th.Tensor, prefixes: th.Tensor, k: th.Tensor
 ) -> tuple[th.Tensor, th.Tensor]:
     """
     Rewards of each pick, eq. 6: r_i = Dist(i - 1) - Dist(i).
 
+    Only the K prefixes of each state are run through the base actor (rows past ``k[b]`` are padding).
+
     :param actor: The base actor pi_base
-    :param reference: The actor whose full-mask action Dist is measured against
+    :param target: (B, action_dim) actions Dist is measured against (see :func:`reference_actions`)
     :param observation: (B, obs) states
     :param task: (B, tasks) task one-hots
-    :param prefixes: (B, S, N) masks m_{0:i} after each pick (rows past k[b] repeat the final mask)
+    :param prefixes: (B, S, N) masks m_{0:i} after each pick (rows past k[b] are not used)
     :param k: (B,) module budgets
     :return: rewards (B, S) (zero past k[b]); Dist(K) of the final masks (B,)
     """
-    distances = action_distances(actor, reference, observation, task, prefixes)
-    with th.no_grad():
-        start = reference.deterministic_action({"observation": observation, "task": task}).norm(
-            dim=-1, keepdim=True
-        )  # Dist(0)
-    previous = th.cat([start, distances[:, :-1]], dim=1)
     valid = th.arange(prefixes.shape[1], device=k.device).unsqueeze(0) < k.unsqueeze(1)
+    distances = masked_action_distances(actor, target, observation, task, prefixes, valid)
+    start = target.norm(dim=-1, keepdim=True)  # Dist(0)
+    previous = th.cat([start, distances[:, :-1]], dim=1)
     rewards = (previous - distances) * valid  # eq. 6
     return rewards, distances.gather(1, (k - 1).unsqueeze(1)).squeeze(1)
 
@@ -107,16 +146,24 @@ def discounted_returns(rewards: th.Tensor, gamma: float) -> th.Tensor:
 
 class SelectionBuffer:
     """
-    D_ims: a FIFO of selection picks ((s, task, K, m_{0:i-1}), pick, advantage of G_i) and the mask after it.
+    D_ims: a FIFO of selection picks ((s, task, K, m_{0:i-1}), pick, advantage of G_i), the mask after the pick
+    and the frozen bar-pi_base's full-mask action in s (the L_RG target, eq. 9: bar-pi_base does not change in
+    the joint phase, so the action computed for the selection rewards is stored instead of recomputed at every
+    gradient step).
 
     :param capacity: Number of picks kept
     :param observation_dim: Size of the flat state
     :param num_tasks: Size of the task one-hot
     :param num_modules: Total number of modules N
+    :param action_dim: Size of the action
     :param device: Torch device
     """
 
-    def __init__(self, capacity: int, observation_dim: int, num_tasks: int, num_modules: int, device: th.device) -> None:
+    fields = ("observation", "task", "k", "chosen", "pick", "advantages", "prefix", "target")
+
+    def __init__(
+        self, capacity: int, observation_dim: int, num_tasks: int, num_modules: int, action_dim: int, device: th.device
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"The selection buffer capacity must be >= 1, got {capacity}")
         self.capacity = capacity
@@ -127,6 +174,7 @@ class SelectionBuffer:
         self.pick = th.zeros(capacity, dtype=th.long, device=device)
         self.advantages = th.zeros(capacity, device=device)
         self.prefix = th.zeros(capacity, num_modules, device=device)
+        self.target = th.zeros(capacity, action_dim, device=device)
         self.position = 0
         self.size = 0
 
@@ -135,6 +183,9 @@ class SelectionBuffer:
 
     def add(self, **fields: th.Tensor) -> None:
         """Append picks; every field is a tensor with the same first dimension (observation, task, k, ...)."""
+        missing = set(self.fields) - set(fields)
+        if missing:
+            raise ValueError(f"Selection buffer fields missing: {sorted(missing)}")
         count = fields["pick"].shape[0]
         index = (self.position + th.arange(count)) % self.capacity
         for name, value in fields.items():
@@ -147,14 +198,13 @@ class SelectionBuffer:
         if self.size == 0:
             raise ValueError("The selection buffer is empty")
         index = th.randint(0, self.size, (batch_size,))
-        names = ("observation", "task", "k", "chosen", "pick", "advantages", "prefix")
-        return {name: getattr(self, name)[index] for name in names}
+        return {name: getattr(self, name)[index] for name in self.fields}
 
 
 def reinforce_loss(selector: IterativeModuleSelector, batch: dict[str, th.Tensor]) -> th.Tensor:
     """REINFORCE loss of eq. 10 on stored picks and their advantages."""
-    distribution = selector.distribution(batch["observation"], batch["task"], batch["k"], batch["chosen"])
-    return -(distribution.log_prob(batch["pick"]) * batch["advantages"]).mean()
+    log_prob = selector.log_prob(batch["observation"], batch["task"], batch["k"], batch["chosen"], batch["pick"])
+    return -(log_prob * batch["advantages"]).mean()
 
 
 def reptile_step(

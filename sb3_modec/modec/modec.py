@@ -127,8 +127,9 @@ class MoDeC(SAC):
         self.ims_optimizer = th.optim.Adam(policy.ims_selector.parameters(), lr=self.ims_learning_rate)
         self.ms_optimizer = th.optim.Adam(policy.ms_selector.parameters(), lr=self.ms_learning_rate)
         ims = policy.ims_selector
+        action_dim = int(np.prod(self.action_space.shape))
         self.selection_buffer = SelectionBuffer(
-            self.ims_buffer_size, ims.observation_dim, ims.num_tasks, ims.num_modules, self.device
+            self.ims_buffer_size, ims.observation_dim, ims.num_tasks, ims.num_modules, action_dim, self.device
         )
         self.num_tasks = get_flattened_obs_dim(self.observation_space["task"])  # type: ignore[index]
         if self.log_ent_coef is not None:
@@ -179,12 +180,12 @@ class MoDeC(SAC):
     def regularization_loss(self) -> th.Tensor:
         """
         L_RG of eq. 9 on a batch of D_ims: || bar-pi_base(s, task, m_full) - pi_base(s, task, m_{0:t_i}) ||.
+
+        bar-pi_base's action is the one stored with each pick (see :class:`SelectionBuffer`).
         """
         batch = self.selection_buffer.sample(self.ims_batch_size)
         obs = {"observation": batch["observation"], "task": batch["task"]}
-        with th.no_grad():
-            target = self.policy.pretrained_actor.deterministic_action(obs)
-        return (target - self.actor.deterministic_action(obs, batch["prefix"])).norm(dim=-1).mean()  # eq. 9
+        return (batch["target"] - self.actor.deterministic_action(obs, batch["prefix"])).norm(dim=-1).mean()  # eq. 9
 
     def task_temperatures(self) -> th.Tensor:
         """The current per-task temperatures alpha_tau, shape (num_tasks,)."""

@@ -8,7 +8,6 @@ and keeps the K best.
 from __future__ import annotations
 
 import torch as th
-from sb3_contrib.common.maskable.distributions import MaskableCategorical
 from torch import nn
 from torch.nn import functional as F
 
@@ -91,17 +90,19 @@ class IterativeModuleSelector(ModuleSelector):
         logits = self.net(th.cat([self.inputs(observation, task, k), chosen], dim=-1))
         return logits.masked_fill(chosen > 0.5, float("-inf"))
 
-    def distribution(self, observation: th.Tensor, task: th.Tensor, k: th.Tensor, chosen: th.Tensor) -> MaskableCategorical:
+    def log_prob(self, observation: th.Tensor, task: th.Tensor, k: th.Tensor, chosen: th.Tensor, pick: th.Tensor) -> th.Tensor:
         """
-        Distribution of the next pick over the modules not chosen yet (for log-probabilities in the loss).
+        Log-probability of a pick under the categorical over the modules not chosen yet (for the loss).
 
         :param observation: (B, obs) states
         :param task: (B, tasks) task one-hots
         :param k: (B,) module budgets
         :param chosen: (B, N) 0/1 mask of the modules chosen so far, m_{0:i-1}
+        :param pick: (B,) indices of the picked modules (never one of ``chosen``)
+        :return: (B,) log pi_ims(pick | s, task, K, m_{0:i-1})
         """
-        logits = self.net(th.cat([self.inputs(observation, task, k), chosen], dim=-1))
-        return MaskableCategorical(logits=logits, masks=chosen < 0.5)
+        log_probs = th.log_softmax(self.masked_logits(observation, task, k, chosen), dim=-1)
+        return log_probs.gather(1, pick.unsqueeze(1)).squeeze(1)
 
     def select(
         self, observation: th.Tensor, task: th.Tensor, k: th.Tensor, deterministic: bool = True
@@ -109,8 +110,8 @@ class IterativeModuleSelector(ModuleSelector):
         """
         Build masks with exactly k[b] ones by max(k) sequential picks (eq. 5).
 
-        Sampling uses the Gumbel-max trick on :meth:`masked_logits`: an exact draw from the same categorical as
-        :meth:`distribution`, without building a distribution object at every pick (that costs ~0.7 ms a call).
+        Sampling uses the Gumbel-max trick on :meth:`masked_logits`: an exact draw from the categorical of
+        :meth:`log_prob`, without building a distribution object at every pick.
 
         :param observation: (B, obs) states
         :param task: (B, tasks) task one-hots

@@ -73,9 +73,10 @@ class SoftModularNet(nn.Module):
         self.routing_heads = nn.ModuleList([nn.Linear(routing_width, m * m) for _ in range(num_layers - 1)])
         self.routing_heads.append(nn.Linear(routing_width, m))  # final mixing weights over the last layer
         self.routing_conditions = nn.ModuleList([nn.Linear(i * m * m, routing_width) for i in range(1, num_layers)])
-        # Modules: one stacked (M, out, in) weight per layer, so a layer's modules run in one batched call and
-        # any subset can be gathered; one parameter per layer (not one (L, M, out, in) tensor) keeps the
-        # backward pass from filling and summing a full-size gradient for every layer it indexes
+        # Modules: one stacked (M, in, out) weight per layer (x @ W + b: stored input-major, so the batched
+        # matmul reads it as it is and its gradient arrives contiguous), so a layer's modules run in one batched
+        # call and any subset can be gathered; one parameter per layer (not one (L, M, in, out) tensor) keeps
+        # the backward pass from filling and summing a full-size gradient for every layer it indexes
         bound = 1.0 / width**0.5
         self.module_weights = nn.ParameterList(
             [nn.Parameter(th.empty(m, width, width).uniform_(-bound, bound)) for _ in range(num_layers)]
@@ -201,15 +202,15 @@ class SoftModularNet(nn.Module):
             if count == 0:  # bypassed layer: its M slots pass their inputs on
                 sources, source_index = inputs, None
             else:
-                sources = self._run_modules(layer, selected, inputs)
                 source_index = None if count == self.num_modules else selected
+                sources = self._run_modules(layer, source_index, inputs)
         last_weights = final_weights
         if source_index is not None:
             last_weights = final_weights[:, source_index]
             last_weights = last_weights / last_weights.sum(-1, keepdim=True)
         return F.relu(th.bmm(last_weights.unsqueeze(1), sources).squeeze(1))
 
-    def _run_modules(self, layer: int, selected: th.Tensor, inputs: th.Tensor) -> th.Tensor:
+    def _run_modules(self, layer: int, selected: th.Tensor | None, inputs: th.Tensor) -> th.Tensor:
         """
         Run the selected modules of one layer on their inputs.
 
@@ -220,19 +221,18 @@ class SoftModularNet(nn.Module):
         ``benchmarks/latency_vs_k.py``). Both give the same numbers.
 
         :param layer: Layer index
-        :param selected: Indices of the selected modules of that layer
+        :param selected: Indices of the selected modules of that layer, ``None`` for all of them
         :param inputs: (B, K_l, in) input of each selected module
         :return: (B, K_l, out) outputs
         """
-        if selected.numel() == self.num_modules or inputs.is_cuda:
-            full = selected.numel() == self.num_modules
+        if selected is None or inputs.is_cuda:
             weight, bias = self.module_weights[layer], self.module_biases[layer]
-            if not full:
+            if selected is not None:
                 weight, bias = weight.index_select(0, selected), bias.index_select(0, selected)
             # (K_l, B, in) x (K_l, in, out) -> (K_l, B, out)
-            return th.baddbmm(bias.unsqueeze(1), inputs.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
+            return th.baddbmm(bias.unsqueeze(1), inputs.transpose(0, 1), weight).transpose(0, 1)
         outputs = [
-            F.linear(inputs[:, slot], self.module_weights[layer][module], self.module_biases[layer][module])
+            th.addmm(self.module_biases[layer][module], inputs[:, slot], self.module_weights[layer][module])
             for slot, module in enumerate(selected.tolist())
         ]
         return th.stack(outputs, dim=1)
@@ -250,11 +250,12 @@ class SoftModularNet(nn.Module):
                 inputs = sources
             else:
                 inputs = F.relu(self._mix(probs[layer - 1], sources, active))
-            # (B, M, in) x (M, out, in) -> (B, M, out)
-            outputs = th.einsum("bmi,moi->bmo", inputs, self.module_weights[layer]) + self.module_biases[layer]
-            bypass = layer_mask[:, layer].sum(-1, keepdim=True) == 0  # (B, 1)
-            sources = th.where(bypass.unsqueeze(-1), inputs, outputs)
-            active = th.where(bypass, th.ones_like(active), layer_mask[:, layer])
+            sources = self._run_modules(layer, None, inputs)
+            active = layer_mask[:, layer]
+            bypass = active.sum(-1, keepdim=True) == 0  # (B, 1)
+            if th.jit.is_tracing() or bool(bypass.any()):  # skip the selects when no row bypasses (not traceable)
+                sources = th.where(bypass.unsqueeze(-1), inputs, sources)
+                active = th.where(bypass, th.ones_like(active), active)
         return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1))
 
     def _layer_counts(self, mask: th.Tensor | None) -> list[int]:
