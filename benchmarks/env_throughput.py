@@ -1,6 +1,7 @@
 """Raw env steps/s per task, and MoDeC training steps/s against SAC with an MLP actor of similar FLOPs.
 
 Usage: python benchmarks/env_throughput.py [--envs toy mt3 highway] [--train-steps 60] [--repeats 3] [--threads 1]
+    [--ims-train-freq 4]
 Writes docs/results/throughput.md (tables, MoDeC/SAC ratios of medians, the command and the machine).
 
 Raw env speed: the base env (no wrappers), random actions, resets included, ``--env-seconds`` per task with the
@@ -9,8 +10,10 @@ per phase, its phase lengths set so that every timed step falls in that phase) a
 same wrapped env (:func:`sb3_modec.wrappers.make_modec_env`), one gradient step per env step, batch 256, after
 ``learning_starts`` random steps; SAC's actor is an MLP with as many hidden layers as MoDeC has module layers and
 a width chosen so its multiply-adds match the full MoDeC actor's; both use the same critic. Timed chunks of
-``--train-steps`` steps alternate between the two models ``--repeats`` times (so machine load hits both alike);
-the tables give medians.
+``--train-steps`` steps alternate between the models ``--repeats`` times (so machine load hits all alike); the
+tables give medians. The joint phase is timed with Algorithm 1's pi_ims update after every env step and, as an
+extra column, with ``ims_train_freq=--ims-train-freq``. The whole-schedule rate combines the per-phase medians
+with the env's phase lengths in ``zoo_configs/modec.yml`` (total steps over the sum of steps / rate per phase).
 """
 
 from __future__ import annotations
@@ -28,13 +31,16 @@ import gymnasium as gym
 import numpy as np
 import stable_baselines3
 import torch as th
+import yaml
 from stable_baselines3 import SAC
 
 import sb3_modec
 from sb3_modec import MoDeC
 from sb3_modec.wrappers import make_modec_env
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "throughput.md"
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results" / "throughput.md"
+ZOO_CONFIG = ROOT / "zoo_configs" / "modec.yml"
 
 #: name -> (gymnasium id, kwargs for the raw-speed env, kwargs for the training env)
 ENVS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
@@ -89,12 +95,29 @@ PHASES: dict[str, dict[str, int]] = {
 }
 
 
-def train_speed(env_id: str, steps: int, repeats: int, seed: int, phases: list[str], **kwargs: Any) -> dict[str, Any]:
+def zoo_schedule(env_id: str) -> dict[str, int]:
+    """Phase lengths of an env's entry in zoo_configs/modec.yml."""
+    entry = yaml.load(ZOO_CONFIG.read_text(), Loader=yaml.UnsafeLoader)[env_id]  # the zoo's own loader (!!float)
+    return {phase: int(entry[f"{phase}_steps"]) for phase in PHASES}
+
+
+def schedule_rate(medians: dict[str, float], schedule: dict[str, int], joint: str = "MoDeC joint") -> float:
+    """Steps/s over a whole schedule: total steps over the time each phase takes at its median rate."""
+    seconds = sum(steps / medians[joint if phase == "joint" else f"MoDeC {phase}"] for phase, steps in schedule.items())
+    return sum(schedule.values()) / seconds
+
+
+def train_speed(
+    env_id: str, steps: int, repeats: int, seed: int, phases: list[str], ims_train_freq: int, **kwargs: Any
+) -> dict[str, Any]:
     """Median training steps/s of MoDeC (per phase) and SAC on the wrapped env, plus the actors' multiply-adds."""
     common = dict(batch_size=256, learning_starts=256, buffer_size=100_000, seed=seed, verbose=0, device="cpu")
+    variants = {f"MoDeC {phase}": PHASES[phase] for phase in phases}
+    if "joint" in phases and ims_train_freq > 1:
+        variants[f"MoDeC joint f{ims_train_freq}"] = dict(PHASES["joint"], ims_train_freq=ims_train_freq)
     models: dict[str, Any] = {
-        f"MoDeC {phase}": MoDeC("MultiInputPolicy", make_modec_env(env_id, **kwargs), **PHASES[phase], **common)
-        for phase in phases
+        name: MoDeC("MultiInputPolicy", make_modec_env(env_id, **kwargs), **arguments, **common)
+        for name, arguments in variants.items()
     }
     modec = next(iter(models.values()))
     base_net = modec.actor.base_net
@@ -124,9 +147,18 @@ def train_speed(env_id: str, steps: int, repeats: int, seed: int, phases: list[s
     print(f"{env_id}: steps/s {summary}; runs {dict((k, [round(r, 1) for r in v]) for k, v in rates.items())}", flush=True)
     for model in models.values():
         model.get_env().close()
+    schedule = zoo_schedule(env_id)
+    schedule_rates = {}
+    if all(f"MoDeC {phase}" in medians for phase in PHASES):
+        schedule_rates["schedule"] = schedule_rate(medians, schedule)
+        for name in medians:
+            if name.startswith("MoDeC joint f"):
+                schedule_rates[f"schedule {name.rsplit(' ', 1)[1]}"] = schedule_rate(medians, schedule, joint=name)
     return {
         "medians": medians,
         "runs": rates,
+        "schedule": schedule,
+        "schedule_rates": schedule_rates,
         "modec_flops": modec_flops,
         "sac_flops": sac_flops,
         "sac_arch": [width] * layers,
@@ -179,17 +211,26 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         "",
     ]
     phases = [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name != "SAC"] if trained else []
-    header = "| env | SAC | " + " | ".join(f"MoDeC {phase} | ratio" for phase in phases) + " | actors (MACs) | critic |"
-    lines += [header, "|---|---:|" + "---:|---:|" * len(phases) + "---|---|"]
+    schedules = [label for label in next(iter(trained.values()))["schedule_rates"]] if trained else []
+    header = "| env | SAC | " + " | ".join(f"MoDeC {phase} | ratio" for phase in phases + schedules)
+    lines += [header + " | actors (MACs) | critic |", "|---|---:|" + "---:|---:|" * len(phases + schedules) + "---|---|"]
     for name, result in trained.items():
         medians = result["medians"]
-        cells = " | ".join(
-            f"{medians['MoDeC ' + phase]:.1f} | {medians['MoDeC ' + phase] / medians['SAC']:.2f}" for phase in phases
-        )
+        rates = [medians["MoDeC " + phase] for phase in phases] + list(result["schedule_rates"].values())
+        cells = " | ".join(f"{rate:.1f} | {rate / medians['SAC']:.2f}" for rate in rates)
         lines.append(
             f"| {ENVS[name][0]} | {medians['SAC']:.1f} | {cells} | MoDeC {result['modec_arch']} ({result['modec_flops']:,}); "
             f"SAC MLP {result['sac_arch']} ({result['sac_flops']:,}) | {result['critic']} |"
         )
+    if schedules:
+        lines += [
+            "",
+            "'joint fN': the joint phase with `ims_train_freq=N` (pi_ims selects and takes its Reptile step every N env",
+            "steps, from the N states acted on since its last update). 'schedule': the whole pretrain / joint / distill",
+            "schedule of the env's zoo entry ("
+            + "; ".join(f"{ENVS[name][0]} {result['schedule']}" for name, result in trained.items())
+            + "), from the per-phase medians; 'schedule fN' with the joint phase at `ims_train_freq=N`.",
+        ]
     lines += ["", "Per-chunk steps/s:", ""]
     for name, result in trained.items():
         runs = "; ".join(f"{model} {[round(r, 1) for r in values]}" for model, values in result["runs"].items())
@@ -207,6 +248,9 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=60, help="env steps per timed training chunk")
     parser.add_argument("--phases", nargs="+", default=list(PHASES), choices=list(PHASES), help="MoDeC phases to time")
     parser.add_argument("--repeats", type=int, default=3, help="timed chunks per model")
+    parser.add_argument(
+        "--ims-train-freq", type=int, default=4, help="also time the joint phase with this ims_train_freq (1: skip)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-train", action="store_true", help="only measure the raw envs")
@@ -218,7 +262,9 @@ def main() -> None:
     trained = {}
     if not args.no_train:
         for name in args.envs:
-            trained[name] = train_speed(ENVS[name][0], args.train_steps, args.repeats, args.seed, args.phases, **ENVS[name][2])
+            trained[name] = train_speed(
+                ENVS[name][0], args.train_steps, args.repeats, args.seed, args.phases, args.ims_train_freq, **ENVS[name][2]
+            )
     write_report(args, raw, trained, time.perf_counter() - start)
 
 

@@ -6,12 +6,13 @@ one; users who compose their own training can pass it explicitly. The phase is a
 the schedule where it stopped.
 
 * ``pretrain``: SAC with the full mask (eq. 3); rollouts use every module.
-* ``joint`` (Algorithm 1): rollouts use masks sampled from pi_ims for the episode's K; after each env step,
-  pi_ims makes ``ims_samples_per_state`` selections from the states just acted on and from
-  ``ims_replay_states`` states of the replay buffer (with their episodes' K), its picks are rewarded by eq. 6
-  and stored in D_ims, and pi_ims takes a Reptile step (eqs. 10-11); the base actor's loss adds L_RG (eq. 9,
-  in ``MoDeC.train``). Algorithm 1 selects on the current state only; the replayed states are our addition:
-  with one state per env step pi_ims learned too slowly for the step budgets of this machine.
+* ``joint`` (Algorithm 1): rollouts use masks sampled from pi_ims for the episode's K; after each env step
+  (every ``ims_train_freq`` env steps), pi_ims makes ``ims_samples_per_state`` selections from the states acted
+  on since its last update and from ``ims_replay_states`` states of the replay buffer (with their episodes' K),
+  its picks are rewarded by eq. 6 and stored in D_ims, and pi_ims takes a Reptile step (eqs. 10-11); the base
+  actor's loss adds L_RG (eq. 9, in ``MoDeC.train``). Algorithm 1 selects on the current state only; the
+  replayed states are our addition: with one state per env step pi_ims learned too slowly for the step budgets
+  of this machine.
 * ``distill`` (Algorithm 2): rollouts use pi_ms's masks; after each env step pi_ms takes a gradient step on
   ``L_KD + L_RL`` (see :mod:`sb3_modec.modec.distillation`); the base actor is frozen.
 * ``done``: after the schedule, rollouts use pi_ms and only the critic keeps learning.
@@ -54,10 +55,12 @@ class MoDeCPhaseCallback(BaseCallback):
         super().__init__(verbose)
         self.phase: str | None = None
         self.user_selector = "ms"
+        self.pending_states: list[dict[str, th.Tensor]] = []  # states acted on since pi_ims's last update
 
     def _on_training_start(self) -> None:
         self.user_selector = self.model.policy.selector
         self.phase = None
+        self.pending_states = []
         self._enter(self.model.phase_at(self.model.num_timesteps))
 
     def _on_training_end(self) -> None:
@@ -87,14 +90,19 @@ class MoDeCPhaseCallback(BaseCallback):
         return True
 
     def _joint_step(self) -> None:
-        """Algorithm 1's inner loop for pi_ims on the states just acted on."""
+        """Algorithm 1's inner loop for pi_ims on the states acted on since its last update."""
         model, policy = self.model, self.model.policy
-        obs, _ = policy.obs_to_tensor(model._last_obs)
-        assert isinstance(obs, dict)
+        current, _ = policy.obs_to_tensor(model._last_obs)
+        assert isinstance(current, dict)
+        self.pending_states.append({key: value.float().clone() for key, value in current.items()})
+        if len(self.pending_states) < model.ims_train_freq:
+            return
+        obs = {key: th.cat([states[key] for states in self.pending_states]) for key in current}
+        self.pending_states = []
         if model.ims_replay_states > 0 and model.replay_buffer is not None and model.replay_buffer.size() > 0:
             replayed = model.replay_buffer.sample(model.ims_replay_states, env=model._vec_normalize_env).observations
             assert isinstance(replayed, dict)
-            obs = {key: th.cat([obs[key].float(), replayed[key].float()]) for key in obs}
+            obs = {key: th.cat([obs[key], replayed[key].float()]) for key in obs}
         samples = model.ims_samples_per_state
         # R selections per state (for the leave-one-out baseline), grouped state by state
         observation = obs["observation"].flatten(1).float().repeat_interleave(samples, dim=0)

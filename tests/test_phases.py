@@ -156,3 +156,28 @@ def test_bad_schedule_arguments():
         MoDeC("MultiInputPolicy", env, pretrain_steps=-1)
     with pytest.raises(ValueError, match="reptile_epsilon"):
         MoDeC("MultiInputPolicy", env, reptile_epsilon=0.0)
+    with pytest.raises(ValueError, match="ims_train_freq"):
+        MoDeC("MultiInputPolicy", env, ims_train_freq=0)
+
+
+@pytest.mark.parametrize("train_freq", [1, 3])
+def test_ims_train_freq_selects_from_every_state_once_per_update(train_freq, monkeypatch):
+    """pi_ims updates every train_freq env steps, from all the states acted on since its last update."""
+    calls, budgets, added = [], [], {}
+    original = MoDeCPhaseCallback._joint_step
+
+    def recording_step(self):
+        calls.append(self.model.num_timesteps)
+        budgets.append(int(self.model._last_obs["budget"][0, 0]))  # K of the state just acted on
+        before = self.model.selection_buffer.position
+        original(self)
+        if self.model.selection_buffer.position != before:
+            added[self.model.num_timesteps] = self.model.selection_buffer.position - before
+
+    monkeypatch.setattr(MoDeCPhaseCallback, "_joint_step", recording_step)
+    model = make_model(pretrain=200, joint=12, distill=0)
+    model.ims_train_freq, model.ims_replay_states, model.ims_samples_per_state = train_freq, 0, 2
+    model.learn(212)
+    assert len(calls) >= 12 and list(added) == calls[train_freq - 1 :: train_freq]
+    for update, step in enumerate(added):  # 2 selections of K picks from each state since the last update
+        assert added[step] == 2 * sum(budgets[update * train_freq : (update + 1) * train_freq])

@@ -49,7 +49,11 @@ class MoDeC(SAC):
     :param ims_gamma: Discount of the selection returns G_i (eq. 10)
     :param ims_samples_per_state: Selections pi_ims makes from each visited state (R of the leave-one-out
         baseline of :mod:`sb3_modec.modec.ims_training`)
-    :param ims_replay_states: Replay-buffer states pi_ims also selects from after each env step
+    :param ims_replay_states: Replay-buffer states pi_ims also selects from at each of its updates
+    :param ims_train_freq: Env steps per pi_ims update: pi_ims selects from every state acted on since its last
+        update (and ``ims_replay_states`` replayed ones), then takes one Reptile step. 1 (default) is Algorithm 1,
+        an update after every env step; larger values trade selector updates for joint-phase speed (measured in
+        docs/results/throughput.md and docs/results/selector_quality.md)
     :param ims_buffer_size: Picks kept in D_ims
     :param ims_batch_size: Minibatch size of pi_ims's updates and of L_RG
     :param rg_weight: Weight of L_RG (eq. 9) in the joint phase's actor loss
@@ -82,6 +86,7 @@ class MoDeC(SAC):
         ims_gamma: float = 1.0,
         ims_samples_per_state: int = 4,
         ims_replay_states: int = 7,
+        ims_train_freq: int = 1,
         ims_buffer_size: int = 16_384,
         ims_batch_size: int = 128,
         rg_weight: float = 1.0,
@@ -94,8 +99,11 @@ class MoDeC(SAC):
             raise ValueError(f"Phase lengths must be >= 0, got {pretrain_steps}, {joint_steps}, {distill_steps}")
         if not 0 < reptile_epsilon <= 1:
             raise ValueError(f"reptile_epsilon must be in (0, 1], got {reptile_epsilon}")
-        if reptile_inner_steps < 1 or ims_batch_size < 1:
-            raise ValueError("reptile_inner_steps and ims_batch_size must be >= 1")
+        if min(reptile_inner_steps, ims_batch_size, ims_train_freq) < 1:
+            raise ValueError(
+                f"reptile_inner_steps, ims_batch_size and ims_train_freq must be >= 1, got {reptile_inner_steps}, "
+                f"{ims_batch_size}, {ims_train_freq}"
+            )
         if kd_weight < 0 or ms_rl_weight < 0 or kd_weight + ms_rl_weight == 0:
             raise ValueError(f"kd_weight and ms_rl_weight must be >= 0 and not both 0, got {kd_weight}, {ms_rl_weight}")
         if ims_samples_per_state < 2:
@@ -110,6 +118,7 @@ class MoDeC(SAC):
         self.ims_gamma = ims_gamma
         self.ims_samples_per_state = ims_samples_per_state
         self.ims_replay_states = ims_replay_states
+        self.ims_train_freq = ims_train_freq
         self.ims_buffer_size = ims_buffer_size
         self.ims_batch_size = ims_batch_size
         self.rg_weight = rg_weight
