@@ -12,6 +12,7 @@ against the masked actor's; see sb3_modec.modec.ims_training), averaged over sta
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -67,6 +68,11 @@ def main() -> None:
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 2, 4, 6, 8, 12, 16])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--train-command",
+        default="python train.py --algo modec --env sb3_modec/ToyReach-v0 -f logs --seed 0 --eval-freq -1",
+        help="the command that trained the model (written to the page)",
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     th.manual_seed(args.seed)
@@ -80,13 +86,14 @@ def main() -> None:
         "Commands:",
         "",
         "```",
-        "python train.py --algo modec --env sb3_modec/ToyReach-v0 -f logs --seed 0 --eval-freq -1",
-        f"python {' '.join(sys.argv)}",
+        args.train_command,
+        f"python {shlex.join(sys.argv)}",
         "```",
         "",
         f"Model: {args.model.name}, trained for {model.num_timesteps} steps (phases {model.pretrain_steps} / "
-        f"{model.joint_steps} / {model.distill_steps}). Success rate over {args.episodes} episodes per cell (same seeds "
-        f"for every cell), +- 95% CI; Dist(K) over {states['observation'].shape[0]} states visited by the full policy. "
+        f"{model.joint_steps} / {model.distill_steps}, ims_train_freq {model.ims_train_freq}). Success rate over "
+        f"{args.episodes} episodes per cell (same seeds for every cell), +- 95% CI; Dist(K) over "
+        f"{states['observation'].shape[0]} states visited by the full policy. "
         "'full' runs every module whatever K.",
         "",
         "| K | " + " | ".join(f"{name} success | {name} Dist(K)" for name in SELECTORS) + " |",

@@ -52,8 +52,9 @@ class MoDeC(SAC):
     :param ims_replay_states: Replay-buffer states pi_ims also selects from at each of its updates
     :param ims_train_freq: Env steps per pi_ims update: pi_ims selects from every state acted on since its last
         update (and ``ims_replay_states`` replayed ones), then takes one Reptile step. 1 (default) is Algorithm 1,
-        an update after every env step; larger values trade selector updates for joint-phase speed (measured in
-        docs/results/throughput.md and docs/results/selector_quality.md)
+        an update after every env step. Larger values speed up the joint phase but give pi_ims fewer updates: on
+        the toy env, 4 made the joint phase 1.2x faster and left pi_ims clearly worse after the same env steps
+        (docs/results/throughput.md, docs/results/selector_quality_ims_train_freq4.md)
     :param ims_buffer_size: Picks kept in D_ims
     :param ims_batch_size: Minibatch size of pi_ims's updates and of L_RG
     :param rg_weight: Weight of L_RG (eq. 9) in the joint phase's actor loss
