@@ -19,8 +19,10 @@ with the env's phase lengths in ``zoo_configs/modec.yml`` (total steps over the 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import os
 import platform
+import pstats
 import statistics
 import sys
 import time
@@ -95,6 +97,35 @@ PHASES: dict[str, dict[str, int]] = {
 }
 
 
+#: breakdown label -> the (end of the source path, function name) pairs whose cumulative time is reported
+PROFILED: dict[str, tuple[tuple[str, str], ...]] = {
+    "learn (all)": (("stable_baselines3/common/off_policy_algorithm.py", "learn"),),
+    "gradient step (train)": (("sb3_modec/modec/modec.py", "train"), ("stable_baselines3/sac/sac.py", "train")),
+    "  L_RG forward (eq. 9)": (("sb3_modec/modec/modec.py", "regularization_loss"),),
+    "pi_ims update (callback)": (("sb3_modec/callbacks.py", "_joint_step"),),
+    "  selection rewards (eq. 6)": (("sb3_modec/modec/ims_training.py", "selection_rewards"),),
+    "  Reptile step (eqs. 10-11)": (("sb3_modec/modec/ims_training.py", "reptile_step"),),
+    "pi_ims selections (rollouts + updates)": (("sb3_modec/nets/selectors.py", "select"),),
+    "pi_ms update (callback)": (("sb3_modec/callbacks.py", "_distill_step"),),
+}
+
+
+def profiled_breakdown(model: Any, steps: int) -> dict[str, float]:
+    """Milliseconds per env step spent in each function of :data:`PROFILED`, over one cProfile'd chunk."""
+    profiler = cProfile.Profile()
+    profiler.enable()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+    breakdown = {}
+    for label, functions in PROFILED.items():
+        seconds = sum(
+            row[3] for key, row in stats.items() if any(key[0].endswith(path) and key[2] == name for path, name in functions)
+        )
+        breakdown[label] = 1000 * seconds / steps
+    return breakdown
+
+
 def zoo_schedule(env_id: str) -> dict[str, int]:
     """Phase lengths of an env's entry in zoo_configs/modec.yml."""
     entry = yaml.load(ZOO_CONFIG.read_text(), Loader=yaml.UnsafeLoader)[env_id]  # the zoo's own loader (!!float)
@@ -142,6 +173,7 @@ def train_speed(
             start = time.perf_counter()
             model.learn(total_timesteps=steps, reset_num_timesteps=False)
             rates[name].append(steps / (time.perf_counter() - start))
+    breakdowns = {name: profiled_breakdown(model, steps) for name, model in models.items()}
     medians = {name: statistics.median(values) for name, values in rates.items()}
     summary = ", ".join(f"{name} {medians[name]:.1f}" for name in models)
     print(f"{env_id}: steps/s {summary}; runs {dict((k, [round(r, 1) for r in v]) for k, v in rates.items())}", flush=True)
@@ -157,6 +189,7 @@ def train_speed(
     return {
         "medians": medians,
         "runs": rates,
+        "breakdowns": breakdowns,
         "schedule": schedule,
         "schedule_rates": schedule_rates,
         "modec_flops": modec_flops,
@@ -231,6 +264,24 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
             + "; ".join(f"{ENVS[name][0]} {result['schedule']}" for name, result in trained.items())
             + "), from the per-phase medians; 'schedule fN' with the joint phase at `ims_train_freq=N`.",
         ]
+    lines += [
+        "",
+        "## Where a training step's time goes (ms per env step, one extra cProfile'd chunk per model)",
+        "",
+        "Cumulative time in each function over the chunk, divided by its env steps; indented rows are part of the",
+        "row above. cProfile slows Python-heavy code, so these add up to more than the timed chunks above: read",
+        "them as shares. 'gradient step' is SAC's `train` (critic, actor and temperature losses); in the joint",
+        "phase it includes L_RG's forward and backward pass through the per-sample-mask actor, of which the",
+        "forward is listed.",
+    ]
+    for name, result in trained.items():
+        models = list(result["breakdowns"])
+        lines += ["", f"{ENVS[name][0]}:", "", "| | " + " | ".join(models) + " |", "|---|" + "---:|" * len(models)]
+        for label in PROFILED:
+            values = [result["breakdowns"][model].get(label, 0.0) for model in models]
+            if any(values):
+                cells = " | ".join(f"{value:.1f}" if value else "" for value in values)
+                lines.append(f"| {label.strip() if not label.startswith(' ') else '- ' + label.strip()} | {cells} |")
     lines += ["", "Per-chunk steps/s:", ""]
     for name, result in trained.items():
         runs = "; ".join(f"{model} {[round(r, 1) for r in values]}" for model, values in result["runs"].items())
