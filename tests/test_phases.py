@@ -116,6 +116,32 @@ def test_one_step_selector_agrees_with_iterative_more_than_random(trained):
     assert (ms * ims).sum() > (random * ims).sum()
 
 
+def test_distances_run_each_distinct_state_and_mask_once(trained):
+    model, _, _ = trained
+    policy, obs = model.policy, states(model, 8)
+    observation, task = obs["observation"].repeat_interleave(3, dim=0), obs["task"].repeat_interleave(3, dim=0)
+    masks = random_mask(th.full((24,), 4), policy.total_modules, th.Generator().manual_seed(2))
+    masks[1::3] = masks[0::3]  # per state: two selections share their mask, the third differs
+    batch_sizes = []
+    hook = policy.actor.base_net.register_forward_pre_hook(lambda _, args: batch_sizes.append(args[0].shape[0]))
+    try:
+        distances = action_distances(policy.actor, policy.pretrained_actor, observation, task, masks.unsqueeze(1))
+    finally:
+        hook.remove()
+    assert batch_sizes == [16]  # 8 states x 2 distinct masks
+    with th.no_grad():
+        target = policy.pretrained_actor.deterministic_action({"observation": observation, "task": task})
+        expected = th.stack(
+            [
+                (policy.actor.deterministic_action({"observation": observation[[i]], "task": task[[i]]}, masks[i]) - target[i])
+                .norm(dim=-1)
+                .squeeze(0)
+                for i in range(24)
+            ]
+        )
+    assert th.allclose(distances.squeeze(1), expected, atol=1e-6)
+
+
 def test_save_load_keeps_selectors_and_phase(trained, tmp_path):
     model, _, _ = trained
     env = make_modec_env("sb3_modec/ToyReach-v0", num_tasks=2)

@@ -53,25 +53,27 @@ def masked_action_distances(
     """
     Dist(m) = || target - pi_base(s, task, m) || for a stack of masks per state (no gradient).
 
+    Identical (state, task, mask) inputs are run once: the R selections from one state often share their first
+    picks (all of them, once pi_ims is confident), so the masked passes are deduplicated before the actor runs.
+
     :param actor: The base actor pi_base, run with the masks
     :param target: (B, action_dim) target actions (see :func:`reference_actions`)
-    :param observation: (B, obs) states
+    :param observation: (B, obs) flat states
     :param task: (B, tasks) task one-hots
     :param masks: (B, S, N) masks, S per state
     :param valid: Optional (B, S) bool: only these (state, mask) pairs are run, the others get distance 0
     :return: (B, S) distances
     """
     batch_size, steps, _ = masks.shape
-    rows, columns = (
-        valid.nonzero(as_tuple=True)
-        if valid is not None
-        else (
-            th.arange(batch_size, device=masks.device).repeat_interleave(steps),
-            th.arange(steps, device=masks.device).repeat(batch_size),
-        )
-    )
+    if valid is None:
+        valid = th.ones(batch_size, steps, dtype=th.bool, device=masks.device)
+    rows, columns = valid.nonzero(as_tuple=True)
+    obs_dim, task_dim = observation.shape[1], task.shape[1]
+    pairs = th.cat([observation[rows], task[rows], masks[rows, columns]], dim=1)
+    inputs, inverse = th.unique(pairs, dim=0, return_inverse=True)
     with th.no_grad():
-        masked = actor.deterministic_action({"observation": observation[rows], "task": task[rows]}, masks[rows, columns])
+        obs = {"observation": inputs[:, :obs_dim], "task": inputs[:, obs_dim : obs_dim + task_dim]}
+        masked = actor.deterministic_action(obs, inputs[:, obs_dim + task_dim :])[inverse]
     distances = th.zeros(batch_size, steps, device=masks.device)
     distances[rows, columns] = (masked - target[rows]).norm(dim=-1)
     return distances
