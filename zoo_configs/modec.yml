@@ -27,8 +27,11 @@ sb3_modec/ToyReach-v0:
   policy_kwargs: "dict(module_width=64, net_arch=[128, 128])"
 
 # Meta-World and driving-suite entries. Budgets are sized for this project's 2-core CPU machine: MoDeC trains at
-# about 3-17 env steps/s here with the default 4 x 4 x 256 actor, depending on the phase (joint is the slowest, 3-8)
-# and on the load of the shared cores (docs/results/throughput.md), so 6e4 steps take two to three hours. The phases
+# about 10-30 env steps/s here with the default 4 x 4 x 256 actor, depending on the phase (pretrain ~17-19, joint
+# ~10-11, distill ~20-30) and on the load of the shared cores (docs/results/throughput.md), so 6e4 steps take about
+# an hour (the 2e4-step MT3 and driving-suite runs took 16 and 23 min, side by side). ims_train_freq: 4 makes the
+# joint phase 1.2-1.5x faster at a cost to pi_ims (docs/results/selector_quality_ims_train_freq4.md); the entries
+# keep Algorithm 1's 1. The phases
 # split n_timesteps as the toy entry does (1/2 pretrain, 1/3 joint, 1/6 distill). Paper-scale budgets are far
 # larger: MT10 is trained for millions of env steps.
 
