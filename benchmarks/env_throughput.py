@@ -244,7 +244,7 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         "",
     ]
     phases = [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name != "SAC"] if trained else []
-    schedules = [label for label in next(iter(trained.values()))["schedule_rates"]] if trained else []
+    schedules = list(next(iter(trained.values()))["schedule_rates"]) if trained else []
     header = "| env | SAC | " + " | ".join(f"MoDeC {phase} | ratio" for phase in phases + schedules)
     lines += [header + " | actors (MACs) | critic |", "|---|---:|" + "---:|---:|" * len(phases + schedules) + "---|---|"]
     for name, result in trained.items():

@@ -104,13 +104,14 @@ class MoDeCPhaseCallback(BaseCallback):
             assert isinstance(replayed, dict)
             obs = {key: th.cat([obs[key], replayed[key].float()]) for key in obs}
         samples = model.ims_samples_per_state
-        # R selections per state (for the leave-one-out baseline), grouped state by state
-        observation = obs["observation"].flatten(1).float().repeat_interleave(samples, dim=0)
-        task = obs["task"].float().repeat_interleave(samples, dim=0)
+        # bar-pi_base's action once per state, then R selections per state (leave-one-out baseline), state by state
+        target = reference_actions(policy.pretrained_actor, obs["observation"].flatten(1), obs["task"])
+        target = target.repeat_interleave(samples, dim=0)
+        observation = obs["observation"].flatten(1).repeat_interleave(samples, dim=0)
+        task = obs["task"].repeat_interleave(samples, dim=0)
         k = module_budget(obs["budget"], policy.total_modules).repeat_interleave(samples, dim=0)
         with th.no_grad():
             _, picks, prefixes = policy.ims_selector.select(observation, task, k, deterministic=False)
-        target = reference_actions(policy.pretrained_actor, observation, task)
         rewards, final_distance = selection_rewards(policy.actor, target, observation, task, prefixes, k)
         returns = discounted_returns(rewards, model.ims_gamma).view(-1, samples, rewards.shape[1])
         advantages = leave_one_out_advantages(returns).flatten(0, 1)
