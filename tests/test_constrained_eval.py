@@ -201,9 +201,12 @@ def test_budget_below_minimum(model):
     methods = modec_methods(model.policy, selectors=["random", "ims"])
     results = evaluate_constrained(methods, [KernelDevice()], **kwargs)
     minima = {c.method: c.adapter.min_budget_ms for c in results.calibrations}
-    budget = results.budgets["kernels (simulated)"][0]
-    assert minima["MoDeC (random modules)"] <= budget < minima["MoDeC-I"]
-    skipped = results.cell("kernels (simulated)", budget, "MoDeC-I")
+    cheap, dear = sorted(minima, key=minima.get)
+    assert minima[cheap] < minima[dear]
+    budget = round((minima[cheap] + minima[dear]) / 2, 4)
+    results = evaluate_constrained(methods, [KernelDevice()], budgets=[budget], **kwargs)
+    assert results.cell("kernels (simulated)", budget, cheap).episodes is not None
+    skipped = results.cell("kernels (simulated)", budget, dear)
     assert skipped.episodes is None and not skipped.feasible and skipped.to_dict()["success_rate"] is None
     assert "| - | - | - |" in markdown_table(results)
 

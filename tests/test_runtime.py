@@ -99,6 +99,28 @@ def test_every_k_and_layer_pattern_matches(model, exported):
     assert runtime.misses == 0
 
 
+def test_modelled_operators_are_the_graphs(model, exported):
+    """What the simulated devices model is what the runtime runs: for every count pattern, the policy's
+    ``PassCost.num_kernels`` of the full-net selector is the number of operators of the pattern's graph."""
+    import onnx
+    import torch as th
+
+    from sb3_modec.runtime.graphs import count_patterns, template_name
+
+    manifest = json.loads((exported / "manifest.json").read_text())
+    for counts in count_patterns(4, 4):
+        graph = onnx.load(str(exported / manifest["templates"]["".join(map(str, counts))]), load_external_data=False).graph
+        assert manifest["templates"]["".join(map(str, counts))] == template_name(counts)
+        mask = th.zeros(16)
+        for layer, count in enumerate(counts):
+            mask[layer * 4 : layer * 4 + count] = 1
+        operators = sum(node.op_type != "Identity" for node in graph.node)
+        assert operators == model.policy.pass_cost(mask, "full").num_kernels, counts
+    # one module per layer reads a single source everywhere: no routing network runs at all
+    one_per_layer = onnx.load(str(exported / template_name((1, 1, 1, 1))), load_external_data=False).graph
+    assert not {"Softmax", "MatMul"} & {node.op_type for node in one_per_layer.node}
+
+
 def test_bad_folders_and_inputs(exported, tmp_path):
     with pytest.raises(ValueError, match="not found"):
         ModularRuntime(tmp_path / "nothing")

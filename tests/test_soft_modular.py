@@ -116,9 +116,11 @@ def test_flops_monotone_in_k_and_modules_dominate():
 
 
 def test_flops_count_matches_a_hand_count():
-    net = SoftModularNet(2, 1, num_layers=1, num_modules=1, module_width=4, routing_width=3)
-    # f(s) 2*4 + h 1*4 + routing hidden 4*3 + final head 3*1 + module 4*4 + final mix 1*4
-    assert net.flops() == 8 + 4 + 12 + 3 + 16 + 4
+    net = SoftModularNet(2, 1, num_layers=1, num_modules=2, module_width=4, routing_width=3)
+    # f(s) 2*4 + h 1*4 + routing hidden 4*3 + final head 3*2 + modules 2*4*4 + final mix 2*4
+    assert net.flops() == 8 + 4 + 12 + 6 + 32 + 8
+    # one module: its output is the only source, the final weight is exactly 1, no routing runs: f(s) + the module
+    assert net.flops(th.tensor([1.0, 0.0])) == 8 + 16
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,7 @@ from sb3_modec.common.observations import (
 from sb3_modec.devices.adapter import ON_INFEASIBLE, DeviceAdapter
 from sb3_modec.devices.base import PassCost
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
+from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
 from sb3_modec.nets.masks import collapse_mask, module_budget, random_mask
 from sb3_modec.nets.selectors import IterativeModuleSelector, OneStepModuleSelector
 from sb3_modec.nets.soft_modular import SoftModularNet
@@ -370,8 +371,10 @@ class MoDeCPolicy(SACPolicy):
         k = int(net.check_mask(mask.cpu(), 1).sum())
         head = net.module_width * int(self.action_space.shape[0])  # the deterministic action's mean head
         flops = net.flops(mask) + head
-        # the operators of the deployment runtime's graph for this mask (action head included)
-        kernels, param_bytes = net.kernel_count(mask), net.param_bytes(mask) + 4 * head
+        # the operators of the deployment runtime's graph for this mask, action head included
+        unit_bounds = unit_action_bounds(self.action_space.low.reshape(-1), self.action_space.high.reshape(-1))
+        kernels = net.kernel_count(mask) + action_head_kernels(unit_bounds)
+        param_bytes = net.param_bytes(mask) + 4 * head
         chooser = {"ims": self.ims_selector, "ms": self.ms_selector}.get(selector)
         if chooser is not None:
             calls = k if selector == "ims" else 1

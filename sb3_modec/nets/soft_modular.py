@@ -30,6 +30,8 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_modec.nets.deployed_pass import DeployedPlan, deployed_plan
+
 
 class SoftModularNet(nn.Module):
     """
@@ -268,52 +270,42 @@ class SoftModularNet(nn.Module):
         mask = self.full_mask() if mask is None else self.check_mask(mask.cpu(), 1)
         return mask.reshape(-1, self.num_layers, self.num_modules)[0].sum(-1).long().tolist()
 
+    def deployed_plan(self, mask: th.Tensor | None = None) -> DeployedPlan:
+        """The structure of the deployed batch-1 pass with this mask (:mod:`sb3_modec.nets.deployed_pass`)."""
+        return deployed_plan(self._layer_counts(mask), self.num_modules)
+
     def kernel_count(self, mask: th.Tensor | None = None) -> int:
         """
         Operators of one batch-1 pass with this mask as the deployment runtime runs it (the graph specialised for the
-        mask, :func:`sb3_modec.runtime.graphs.template_graph`), which the simulated devices model.
-
-        Routing: 7 for the encoder, task embedding, routing hidden layer and ReLU(f(s)), 5 per layer for the routing
-        conditions, heads and softmaxes. The first module layer: one ``Gemm`` per selected module (one ``Expand`` if
-        it is bypassed). Each later layer: up to 4 for the selection of its routing rows and columns (a gather of
-        the rows of a partial layer, a gather and a renormalisation of the columns after a partial layer: charged
-        for every layer, an upper bound of at most 4 ops per layer that keeps the count non-decreasing in K), the
-        concatenation of the sources, the mixing matmul and its ReLU, the split of its output, and one ``Gemm`` per
-        selected module. Then 6 for the final mixing and 9 for the action head.
+        mask, :func:`sb3_modec.runtime.graphs.template_graph`), which the simulated devices model; the policy's
+        action head is not included (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels`).
         """
-        counts = self._layer_counts(mask)
-        total = 7 + 5 * self.num_layers + max(counts[0], 1) + sum(8 + count for count in counts[1:]) + 6 + 9
-        return total + (1 if isinstance(self.output_layer, nn.Linear) else 0)
+        return self.deployed_plan(mask).kernel_count() + (1 if isinstance(self.output_layer, nn.Linear) else 0)
 
     def param_bytes(self, mask: th.Tensor | None = None) -> int:
-        """Bytes of weights one forward pass with this mask reads (the selected modules and every shared layer)."""
-        weight, bias = self.module_weights[0], self.module_biases[0]
-        per_module = (weight[0].numel() + bias[0].numel()) * weight.element_size()
-        shared = sum(p.numel() * p.element_size() for name, p in self.named_parameters() if not name.startswith("module_"))
-        return shared + per_module * sum(self._layer_counts(mask))
+        """
+        Bytes of weights one deployed pass with this mask reads: the state encoder, the selected modules, the part
+        of the routing network the pass runs (:meth:`deployed_plan`) and the output layer.
+        """
+        plan = self.deployed_plan(mask)
+        element = self.module_weights[0].element_size()
+        count = sum(p.numel() for p in self.state_encoder.parameters())
+        count += sum(p.numel() for p in self.output_layer.parameters())
+        count += plan.routing_parameters(self.num_tasks, self.module_width, self.routing_width)
+        count += sum(plan.counts) * (self.module_width + 1) * self.module_width
+        return element * count
 
     def flops(self, mask: th.Tensor | None = None) -> int:
         """
-        Analytical multiply-add count of one batch-1 forward pass with this mask (sparse path).
-
-        Counts every matmul (encoder, task embedding, routing, selected modules, output) and the weighted sums
-        of the mixing; element-wise operations are not counted.
+        Analytical multiply-add count of one batch-1 deployed pass with this mask: every matmul it runs (encoder,
+        the routing it needs, selected modules, output) and the weighted sums of its mixings; element-wise
+        operations are not counted. The routing that cannot change the output is not run
+        (:mod:`sb3_modec.nets.deployed_pass`), so this is the work of the deployment runtime's graph, not of the
+        eager pass (which computes the whole routing network).
 
         :param mask: Module mask of shape (N,); ``None`` means every module
         """
-        w, m, r = self.module_width, self.num_modules, self.routing_width
-        total = self.observation_dim * w + self.num_tasks * w + w * r  # f(s), h(task), routing hidden
-        total += (self.num_layers - 1) * r * m * m + r * m  # routing heads
-        total += sum(i * m * m * r for i in range(1, self.num_layers))  # routing conditions
-        counts = self._layer_counts(mask)
-        previous = 1  # sources of the first layer: ReLU(f(s)) only
-        for layer, count in enumerate(counts):
-            targets = count if count > 0 else m
-            if layer > 0:
-                total += targets * previous * w  # mixing
-            total += count * w * w  # selected modules
-            previous = targets
-        total += previous * w  # final mixing
+        total = self.deployed_plan(mask).flops(self.observation_dim, self.num_tasks, self.module_width, self.routing_width)
         if isinstance(self.output_layer, nn.Linear):
-            total += w * self.output_dim
+            total += self.module_width * self.output_dim
         return int(total)

@@ -26,6 +26,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from sb3_modec.nets.deployed_pass import DeployedPlan, MixingStep, deployed_plan, unit_action_bounds
+
 OPSET_VERSION = 17
 IR_VERSION = 8
 WEIGHTS_FILE = "weights.bin"
@@ -159,11 +161,9 @@ def selector_graph(layers: list[tuple[np.ndarray, np.ndarray]], observation_dim:
     return builder.model(inputs, outputs, "pi_ms_top_k")
 
 
-def _routing(builder: GraphBuilder, num_layers: int, num_modules: int, batch_one: bool = False) -> tuple[str, list[str], str]:
-    """
-    The routing network (mask-independent): ReLU(f(s)) (B, W), L - 1 routing tensors (B, M, M) (``(M, M)`` with
-    ``batch_one``), final weights (B, M).
-    """
+def _routing(builder: GraphBuilder, num_layers: int, num_modules: int) -> tuple[str, list[str], str]:
+    """The whole routing network (the generic graph's): ReLU(f(s)) (B, W), L - 1 routing tensors (B, M, M), final weights
+    (B, M)."""
     m = num_modules
     encoded = builder.gemm("observation", builder.external("enc.w"), builder.external("enc.b"))
     embedding = builder.op("Relu", [builder.op("Mul", [encoded, builder.op("MatMul", ["task", builder.external("task.w")])])])
@@ -171,7 +171,7 @@ def _routing(builder: GraphBuilder, num_layers: int, num_modules: int, batch_one
     routing_input = builder.op("Relu", [hidden])
     probs, flat_probs = [], []
     final = ""
-    square = builder.constant(np.array([m, m] if batch_one else [-1, m, m], dtype=np.int64), "shape.square")
+    square = builder.constant(np.array([-1, m, m], dtype=np.int64), "shape.square")
     flat = builder.constant(np.array([-1, m * m], dtype=np.int64), "shape.flat")
     for layer in range(num_layers):
         if layer > 0:
@@ -189,16 +189,22 @@ def _routing(builder: GraphBuilder, num_layers: int, num_modules: int, batch_one
 
 
 def _head(builder: GraphBuilder, latent: str) -> str:
-    """Deterministic action in the env's bounds: tanh(mu(latent)) unscaled as SB3's ``unscale_action``, then clipped."""
+    """
+    Deterministic action in the env's bounds: tanh(mu(latent)) unscaled as SB3's ``unscale_action``
+    (``low + (a + 1) (high - low) / 2``, folded into one scale and one shift), then clipped to the bounds against
+    float rounding. With bounds of [-1, 1] the action is tanh(mu(latent)) itself (2 operators,
+    :func:`~sb3_modec.nets.deployed_pass.action_head_kernels`).
+    """
+    assert builder.layout is not None
     action = builder.op("Tanh", [builder.gemm(latent, builder.external("mu.w"), builder.external("mu.b"))])
-    low, high = builder.external("low"), builder.external("high")
-    half_range = builder.op("Mul", [builder.op("Sub", [high, low]), builder.constant(np.float32(0.5), "half")])
-    unscaled = builder.op(
-        "Add", [low, builder.op("Mul", [builder.op("Add", [action, builder.constant(np.float32(1.0), "one")]), half_range])]
-    )
-    output = builder.op("Max", [builder.op("Min", [unscaled, high]), low])
-    builder.nodes.append(helper.make_node("Identity", [output], ["action"]))
-    return output
+    low, high = builder.layout.arrays["low"], builder.layout.arrays["high"]
+    if not unit_action_bounds(low, high):
+        half_range = builder.constant(((high - low) / 2).astype(np.float32), "half_range")
+        middle = builder.constant((low + (high - low) / 2).astype(np.float32), "middle")
+        unscaled = builder.op("Add", [builder.op("Mul", [action, half_range]), middle])
+        action = builder.op("Max", [builder.op("Min", [unscaled, builder.external("high")]), builder.external("low")])
+    builder.nodes.append(helper.make_node("Identity", [action], ["action"]))
+    return action
 
 
 def _renormalise(builder: GraphBuilder, weights: str) -> str:
@@ -206,69 +212,119 @@ def _renormalise(builder: GraphBuilder, weights: str) -> str:
     return builder.op("Div", [weights, builder.op("ReduceSum", [weights, axis], keepdims=1)])
 
 
+def _template_routing(builder: GraphBuilder, plan: DeployedPlan, encoded: str) -> list[dict[str, str]]:
+    """
+    The routing heads a template's plan needs (none, or heads 0 .. H - 1), each as the forms its mixing and the
+    later heads read: ``"logits"`` ((M, M), or (1, M) for the final head) and ``"probs"`` (their softmax).
+    """
+    heads: list[dict[str, str]] = []
+    if plan.routing_heads == 0:
+        return heads
+    m = plan.num_modules
+    task_embedding = builder.op("MatMul", ["task", builder.external("task.w")])
+    embedding = builder.op("Relu", [builder.op("Mul", [encoded, task_embedding])])
+    hidden = builder.gemm(embedding, builder.external("rh.w"), builder.external("rh.b"))
+    routing_input = builder.op("Relu", [hidden])
+    flat_probs: list[str] = []
+    for head in range(plan.routing_heads):
+        if head > 0:
+            condition_input = flat_probs[0] if head == 1 else builder.op("Concat", flat_probs, axis=1)
+            condition = builder.gemm(condition_input, builder.external(f"cond{head}.w"), builder.external(f"cond{head}.b"))
+            routing_input = builder.op("Relu", [builder.op("Mul", [condition, hidden])])
+        logits = builder.gemm(routing_input, builder.external(f"head{head}.w"), builder.external(f"head{head}.b"))
+        mixing, later = plan.steps[head].mixing, head < plan.routing_heads - 1
+        forms = {"logits": logits}
+        if head == plan.num_layers - 1:
+            if mixing == "full":
+                forms["probs"] = builder.op("Softmax", [logits], axis=-1)
+        else:
+            forms["logits"] = builder.op("Reshape", [logits, builder.constant(np.array([m, m], np.int64), "shape.square")])
+            if later or mixing in ("full", "rows"):
+                forms["probs"] = builder.op("Softmax", [forms["logits"]], axis=-1)
+            if later:
+                flat = builder.constant(np.array([1, m * m], np.int64), "shape.flat")
+                flat_probs.append(builder.op("Reshape", [forms["probs"], flat]))
+        heads.append(forms)
+    return heads
+
+
+def _routed(builder: GraphBuilder, step: MixingStep, head: dict[str, str], sources: str | list[str], prefix: str) -> str:
+    """
+    A mixing's routed inputs ReLU(P @ sources) (T, W), P the routing rows over the active sources: as they are
+    (``"full"``), a gather of rows (``"rows"``, bound ``{prefix}.rows``), or a softmax over the gathered logits of
+    the (target, source) pairs (``"subset"``, bound ``{prefix}.pairs`` (T, S, 2); the final mixing's
+    ``final.cols`` (S,)).
+    """
+    if step.mixing == "full":
+        routing = head["probs"]
+    elif step.mixing == "rows":
+        rows = builder.constant(np.arange(step.count, dtype=np.int64), f"{prefix}.rows")
+        routing = builder.op("Gather", [head["probs"], rows])
+    elif prefix == "final":
+        cols = builder.constant(np.arange(step.sources, dtype=np.int64), "final.cols")
+        routing = builder.op("Softmax", [builder.op("Gather", [head["logits"], cols], axis=1)], axis=-1)
+    else:
+        pairs = np.stack(np.meshgrid(np.arange(step.targets), np.arange(step.sources), indexing="ij"), axis=-1)
+        gathered = builder.op("GatherND", [head["logits"], builder.constant(pairs.astype(np.int64), f"{prefix}.pairs")])
+        routing = builder.op("Softmax", [gathered], axis=-1)
+    return builder.op("Relu", [builder.op("MatMul", [routing, _stack(builder, sources)])])
+
+
 def template_graph(
     layout: WeightLayout, counts: Sequence[int], observation_dim: int, num_tasks: int, action_dim: int
 ) -> onnx.ModelProto:
     """
-    The batch-1 actor for every mask with these per-layer module counts (see the module docstring).
+    The batch-1 actor for every mask with these per-layer module counts, as :func:`sb3_modec.nets.deployed_pass.deployed_plan`
+    lays it out: only the routing heads that a mixing needs, no mixing where a layer reads a single source.
 
     Initializers the runtime binds per mask: ``l{l}.slot{i}.w`` / ``.b`` (the weights of the i-th selected module of
-    layer l; by default module i), ``l{l}.rows`` (the selected modules of a partial layer l > 0: routing rows),
-    ``l{l}.cols`` and ``final.cols`` (the active modules of the previous partial layer: routing columns).
-    A layer's sources are a (S, W) matrix (its rows: the previous layer's module outputs, concatenated); the routed
-    inputs of its T targets are ``ReLU(P @ sources)`` for the (renormalised) (T, S) routing rows P, split into rows
-    that each feed one module's ``Gemm``. A bypassed layer's routed inputs are the next layer's sources as they are.
+    layer l; by default module i), ``l{l}.rows`` (a partial layer's selected modules: its routing rows),
+    ``l{l}.pairs`` ((target, source) index pairs of the routing logits when the previous layer is partial) and
+    ``final.cols`` (the last partial layer's modules). A layer's sources are its previous layer's module outputs
+    (or the M routed inputs a bypassed layer passes on); a mixing's routed inputs feed one module ``Gemm`` each.
 
     :param layout: The weights file's layout
     :param counts: (c_1, ..., c_L), each in 0..M, at least one > 0
     :return: a model with inputs ``observation`` (1, obs), ``task`` (1, tasks) and output ``action`` (1, action_dim)
     """
-    num_layers = len(counts)
-    m, width = layout.shape("mod0.w")[:2]
-    if not all(0 <= count <= m for count in counts) or sum(counts) < 1:
-        raise ValueError(f"a count pattern needs 0..{m} modules per layer and at least one in all, got {tuple(counts)}")
+    m = layout.shape("mod0.w")[0]
+    plan = deployed_plan(counts, m)
     builder = GraphBuilder(layout)
-    stream, probs, final = _routing(builder, num_layers, m, batch_one=True)
-    sources: str | list[str] = stream  # a (S, W) matrix, or a list of S (1, W) module outputs
-    partial_previous = False  # whether the previous layer's sources are a strict subset of its M modules
-    for layer, count in enumerate(counts):
-        if layer == 0:
-            if count == 0:  # bypassed first layer: M copies of ReLU(f(s))
-                sources = builder.op("Expand", [stream, builder.constant(np.array([m, width], np.int64), "shape.bypass")])
-                continue
-            inputs = [stream] * count
-        else:
-            routing = probs[layer - 1]  # (M, M)
-            if 0 < count < m:
-                rows = builder.constant(np.arange(count, dtype=np.int64), f"l{layer}.rows")
-                routing = builder.op("Gather", [routing, rows], axis=0)
-            if partial_previous:
-                cols = builder.constant(np.arange(len(sources), dtype=np.int64), f"l{layer}.cols")
-                routing = _renormalise(builder, builder.op("Gather", [routing, cols], axis=1))
-            matrix = _stack(builder, sources)
-            mixed = builder.op("Relu", [builder.op("MatMul", [routing, matrix])])  # (T, W)
-            if count == 0:  # bypassed layer: its M slots pass their routed inputs on
-                sources, partial_previous = mixed, False
-                continue
-            if count == 1:
-                inputs = [mixed]
-            else:
-                inputs = [builder.name("split") for _ in range(count)]
-                builder.nodes.append(helper.make_node("Split", [mixed], inputs, axis=0))
-        sources = [
+    encoded = builder.gemm("observation", builder.external("enc.w"), builder.external("enc.b"))
+    stream = builder.op("Relu", [encoded])
+    heads = _template_routing(builder, plan, encoded)
+
+    def run_modules(layer: int, inputs: list[str]) -> list[str]:
+        slots = [(f"l{layer}.slot{i}", i) for i in range(len(inputs))]
+        return [
             builder.gemm(
-                x,
-                builder.external(f"l{layer}.slot{i}.w", f"mod{layer}.w", i),
-                builder.external(f"l{layer}.slot{i}.b", f"mod{layer}.b", i),
+                x, builder.external(f"{slot}.w", f"mod{layer}.w", i), builder.external(f"{slot}.b", f"mod{layer}.b", i)
             )
-            for i, x in enumerate(inputs)
+            for x, (slot, i) in zip(inputs, slots)
         ]
-        partial_previous = count < m
-    last = final  # (1, M)
-    if partial_previous:
-        cols = builder.constant(np.arange(len(sources), dtype=np.int64), "final.cols")
-        last = _renormalise(builder, builder.op("Gather", [final, cols], axis=1))
-    _head(builder, builder.op("Relu", [builder.op("MatMul", [last, _stack(builder, sources)])]))
+
+    # sources: one vector (1, W), a (S, W) matrix of routed inputs, or a list of S module outputs (1, W)
+    sources: str | list[str] = run_modules(0, [stream] * plan.counts[0]) if plan.counts[0] > 0 else stream
+    relu_inputs = plan.relu_inputs()
+    for index, step in enumerate(plan.steps):
+        layer = index + 1
+        if step.mixing == "none":
+            single = sources[0] if isinstance(sources, list) else sources
+            routed = builder.op("Relu", [single]) if relu_inputs[index] else single
+            inputs = [routed] * step.count
+        else:
+            routed = _routed(builder, step, heads[index], sources, "final" if layer == plan.num_layers else f"l{layer}")
+            if step.count <= 1:
+                inputs = [routed] * step.count
+            else:
+                inputs = [builder.name("split") for _ in range(step.count)]
+                builder.nodes.append(helper.make_node("Split", [routed], inputs, axis=0))
+        if layer == plan.num_layers:
+            _head(builder, routed)
+        elif step.count == 0:  # bypassed layer: its slots pass their routed inputs on
+            sources = routed
+        else:
+            sources = run_modules(layer, inputs)
     inputs = [_value("observation", [1, observation_dim]), _value("task", [1, num_tasks])]
     return builder.model(inputs, [_value("action", [1, action_dim])], "actor_" + "".join(map(str, counts)))
 

@@ -40,7 +40,7 @@ from sb3_modec.common.json_files import read_json_file
 
 MANIFEST_FILE = "manifest.json"
 MANIFEST_FORMAT = "sb3-modec-runtime"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: templates laid out by sb3_modec.nets.deployed_pass (routing pruned, logit pairs)
 #: The graph files the runtime opens, relative to the folder (the templates are listed in the manifest)
 SELECTOR_FILE = "selector.onnx"
 GENERIC_FILE = "generic.onnx"
@@ -142,6 +142,8 @@ class ModularRuntime:
         self._selector_layers = [(self._arrays[f"sel{i}.w"], self._arrays[f"sel{i}.b"]) for i in range(count)]
         if not self._selector_layers:
             raise ValueError(f"{self.folder}: the weights hold no selector layers (sel0.w ...)")
+        self._selector_input = np.zeros(self.observation_dim + self.num_tasks + 1, np.float32)
+        self._selector_hidden = [np.empty(weight.shape[1], np.float32) for weight, _ in self._selector_layers]
         self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
         self._sessions: dict[bytes, ort.InferenceSession] = {}  # keyed by the (N,) bool mask's bytes
         self._selector = ort.InferenceSession(
@@ -241,18 +243,16 @@ class ModularRuntime:
         for layer in range(self.num_layers):
             selected = np.flatnonzero(layer_mask[layer])
             for slot, module in enumerate(selected):
-                weight = self._arrays[f"mod{layer}.w"][module]
-                bias = self._arrays[f"mod{layer}.b"][module]
-                options.add_initializer(f"l{layer}.slot{slot}.w", self._value(weight))
-                options.add_initializer(f"l{layer}.slot{slot}.b", self._value(bias))
+                options.add_initializer(f"l{layer}.slot{slot}.w", self._value(self._arrays[f"mod{layer}.w"][module]))
+                options.add_initializer(f"l{layer}.slot{slot}.b", self._value(self._arrays[f"mod{layer}.b"][module]))
+            # Routing indices; a template reads only those its pattern needs (ONNX Runtime ignores the others)
             if layer > 0 and 0 < len(selected) < self.num_modules:
                 options.add_initializer(f"l{layer}.rows", self._value(selected.astype(np.int64)))
             if layer > 0 and previous is not None:
-                options.add_initializer(f"l{layer}.cols", self._value(previous.astype(np.int64)))
-            if len(selected) > 0:
-                previous = selected if len(selected) < self.num_modules else None
-            else:
-                previous = None
+                rows = selected if len(selected) > 0 else np.arange(self.num_modules)
+                pairs = np.stack(np.meshgrid(rows, previous, indexing="ij"), axis=-1).astype(np.int64)
+                options.add_initializer(f"l{layer}.pairs", self._value(pairs))
+            previous = selected if 0 < len(selected) < self.num_modules else None
         if previous is not None:
             options.add_initializer("final.cols", self._value(previous.astype(np.int64)))
         path = self.folder / self.manifest["templates"][pattern]
@@ -301,14 +301,19 @@ class ModularRuntime:
         if self.selector == "onnx":
             feed = {"observation": observation, "task": task, "k_fraction": fraction, "k": np.array([k], np.int64)}
             indices = self._selector.run(["indices"], feed)[0][0]
-        else:
-            x = np.concatenate([observation, task, fraction], axis=1)
+        else:  # in place, in buffers allocated once: numpy's per-call overhead is most of this MLP's time
+            x = self._selector_input
+            x[: self.observation_dim] = observation[0]
+            x[self.observation_dim : -1] = task[0]
+            x[-1] = fraction[0, 0]
             last = len(self._selector_layers) - 1
-            for index, (weight, bias) in enumerate(self._selector_layers):
-                x = np.dot(x, weight) + bias
+            for index, ((weight, bias), out) in enumerate(zip(self._selector_layers, self._selector_hidden)):
+                np.dot(x, weight, out=out)
+                out += bias
                 if index < last:
-                    np.maximum(x, 0.0, out=x)
-            indices = np.argpartition(-x[0], k - 1)[:k]
+                    np.maximum(out, 0.0, out=out)
+                x = out
+            indices = np.argpartition(x, self.total_modules - k)[self.total_modules - k :]
         mask = np.zeros(self.total_modules, dtype=bool)
         mask[indices] = True
         return mask
