@@ -204,10 +204,10 @@ def test_modelled_latency_follows_k_on_every_profile(width):
         k: [th.zeros(16).index_fill_(0, th.randperm(16, generator=generator)[:k], 1.0) for _ in range(50)]
         for k in range(1, 17)
     }
+    costs = {k: [policy.pass_cost(mask, "ms") for mask in masks[k]] for k in masks}
     for name in profiles:
         device = load_device(name)
         assert device.simulated and "(simulated)" in device.label
-        costs = {k: [policy.pass_cost(mask, "ms") for mask in masks[k]] for k in masks}
         means = [np.mean([device.expected_latency_ms(cost) for cost in costs[k]]) for k in range(1, 17)]
         assert all(earlier <= 1.05 * later for earlier, later in zip(means, means[1:])), (name, means)
         assert means[-1] > 2 * means[0], (name, means)
