@@ -191,6 +191,11 @@ def calibrate_method(
     :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
     """
     with using_method(method):
+        if getattr(device, "runs_runtime", False):  # export the runtime on the states the policy visits
+            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime  # its module imports this one
+
+            export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
+            policy_runtime(method.policy, getattr(device, "threads", 1), states=export_states)
         if states is None:
             states = rollout_states(method.policy, env, num_states, seed)
         factories = [pass_factory(method.policy, state, device=device) for state in states]

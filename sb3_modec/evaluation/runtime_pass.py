@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import tempfile
 import weakref
+from collections.abc import Sequence
+from typing import Optional
 
 import numpy as np
 import torch as th
@@ -16,8 +18,10 @@ import torch as th
 from sb3_modec.evaluation.methods import PolicyPass
 from sb3_modec.modec.policies import MoDeCPolicy
 
-#: States on which the export collects the masks pi_ms picks (the runtime builds their sessions when it loads)
+#: States on which the export collects the masks pi_ms picks for every K (the runtime builds their sessions when it
+#: loads), and at most how many of those masks (the most frequent) get a session
 EXPORT_STATES = 256
+EXPORT_MASKS = 1024
 #: Random masks per K the random-modules method draws from on the runtime (their sessions are built once)
 RANDOM_POOL = 8
 #: (id(policy), threads) -> runtime; an entry is dropped when its policy is garbage collected
@@ -41,12 +45,17 @@ def random_pool(runtime, k: int) -> list[np.ndarray]:
     return pools[k]
 
 
-def policy_runtime(policy: MoDeCPolicy, threads: int = 1):  # -> sb3_modec.runtime.ModularRuntime
+def policy_runtime(
+    policy: MoDeCPolicy, threads: int = 1, states: Optional[Sequence[dict[str, np.ndarray]]] = None
+):  # -> sb3_modec.runtime.ModularRuntime
     """
     The deployment runtime of a policy (exported on first use, then cached while the policy lives).
 
     :param policy: The policy
     :param threads: ONNX Runtime intra-op threads
+    :param states: Env observations on which the export collects pi_ms's masks, as a deployment exports with
+        ``export --env`` (the calibration passes the policy's own rollouts); ``None``: sampled states. Only the first
+        call of a policy exports: later ones reuse its runtime
     """
     key = (id(policy), threads)
     if key not in _RUNTIMES:
@@ -59,7 +68,12 @@ def policy_runtime(policy: MoDeCPolicy, threads: int = 1):  # -> sb3_modec.runti
                 f"(pip install 'sb3-modec[export]'): {error}"
             ) from error
         folder = tempfile.TemporaryDirectory(prefix="sb3_modec_runtime_")
-        report = export_runtime(policy, folder.name, num_states=EXPORT_STATES, check=16)
+        arrays = None
+        if states is not None:
+            arrays = tuple(
+                np.stack([np.asarray(obs[key], np.float32).reshape(-1) for obs in states]) for key in ("observation", "task")
+            )
+        report = export_runtime(policy, folder.name, states=arrays, num_states=EXPORT_STATES, max_masks=EXPORT_MASKS, check=16)
         if not report.max_error < 1e-4:
             raise ValueError(f"the exported runtime differs from predict by {report.max_error:.2e}")
         runtime = ModularRuntime(folder.name, threads=threads)
