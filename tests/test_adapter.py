@@ -128,3 +128,23 @@ def test_bad_construction_and_unfitted(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="not a device-adapter file"):
         DeviceAdapter.load(tmp_path / "bad.json")
+
+
+def test_targets_cap_k_across_a_gap(tmp_path):
+    """Calibrated targets with a gap (K = 1 runs no routing, K = 2 all of it): no budget gets a K whose target
+    exceeds it, whatever the piecewise-linear fit does in the gap; the cap survives save / load."""
+    from sb3_modec.devices.calibration import fit_percentile_adapter
+
+    rng = np.random.default_rng(0)
+    medians = {1: 0.37, **{k: 1.0 + 0.04 * k for k in range(2, 17)}}
+    samples = [(k, medians[k] * rng.uniform(1.0, 1.1)) for k in medians for _ in range(32)]
+    adapter, targets = fit_percentile_adapter(samples, 16)
+    assert adapter.targets_ms == targets.targets_ms
+    budgets = np.linspace(adapter.min_budget_ms, max(targets.targets_ms.values()) * 1.05, 200)
+    for budget, k in zip(budgets, adapter.predict_k(budgets)):
+        assert targets.targets_ms[int(k)] <= budget * (1 + 1e-6) or k == 1
+    gap = (targets.targets_ms[1] + targets.targets_ms[2]) / 2
+    assert adapter.predict_k(gap) == 1
+    adapter.save(tmp_path / "adapter.json")
+    loaded = DeviceAdapter.load(tmp_path / "adapter.json")
+    np.testing.assert_array_equal(loaded.predict_k(budgets), adapter.predict_k(budgets))

@@ -49,6 +49,13 @@ class DeviceAdapter:
     under a budget is ``K = clip(floor(pi_da(c)), 1, N)`` (floor up to :data:`FLOOR_TOLERANCE`), non-decreasing
     in the budget.
 
+    Capped by the calibrated targets: where the adapter knows the budget each K needs (:attr:`targets_ms`, set by
+    :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`), K is at most the largest K whose target fits the
+    budget. This is this package's addition to the paper's pi_da: a piecewise-linear fit is not identified between
+    calibrated latencies far apart (on the deployment runtime K = 1 runs no routing network and K = 2 often runs all
+    of it, see :mod:`sb3_modec.nets.deployed_pass`), and L_DA alone may put its rise anywhere in such a gap, i.e.
+    predict a K for a budget below that K's measured need.
+
     Budgets below what K = 1 needs (:attr:`min_budget_ms`): with ``on_infeasible="raise"`` (default)
     :meth:`predict_k` raises a ``ValueError`` naming the budget and the minimum; with ``on_infeasible="min_k"``
     it returns K = 1 and the caller must count the step as a violation (K = 1 is the best it can do, and it is
@@ -78,6 +85,8 @@ class DeviceAdapter:
         #: The calibration's noise model ("multiplicative" or "additive") and its additive bound d (ms)
         self.noise_model: Optional[str] = None
         self.excess_ms: Optional[float] = None
+        #: K -> the budget K needs according to the calibration (the points pi_da was fitted on), which caps K
+        self.targets_ms: Optional[dict[int, float]] = None
         self._bias = 0.0
         self._slopes = np.zeros(num_segments)
 
@@ -220,8 +229,19 @@ class DeviceAdapter:
                 f"{self.device_name or 'this device'}; pass on_infeasible='min_k' to run K=1 and count a violation"
             )
         k = np.clip(np.floor(self.output(budgets) + FLOOR_TOLERANCE), 1, self.num_modules).astype(np.int64)
+        targets = self.calibrated_targets()
+        if targets:  # the largest K whose calibrated target fits (float32 comparison, as below_minimum)
+            ks = np.array(sorted(targets), dtype=np.int64)
+            needs = np.array([targets[int(key)] for key in ks], dtype=np.float64).astype(np.float32)
+            fits = needs[None, :] <= budgets.astype(np.float32).reshape(-1, 1)
+            cap = np.where(fits, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
+            k = np.minimum(k, cap)
         k = np.where(below, 1, k)
         return int(k) if k.ndim == 0 else k
+
+    def calibrated_targets(self) -> Optional[dict[int, float]]:
+        """K -> the budget (ms) K needs, which caps :meth:`predict_k` (``None``: no cap, pi_da alone)."""
+        return self.targets_ms
 
     def save(self, path: Union[str, Path]) -> None:
         """
@@ -243,6 +263,7 @@ class DeviceAdapter:
             "spread": self.spread,
             "noise_model": self.noise_model,
             "excess_ms": self.excess_ms,
+            "targets_ms": None if self.targets_ms is None else {str(k): v for k, v in self.targets_ms.items()},
         }
         write_json_file(path, ADAPTER_FORMAT, ADAPTER_FORMAT_VERSION, content)
 
@@ -267,6 +288,8 @@ class DeviceAdapter:
         adapter.spread = None if data.get("spread") is None else float(data["spread"])
         adapter.noise_model = data.get("noise_model")
         adapter.excess_ms = None if data.get("excess_ms") is None else float(data["excess_ms"])
+        targets = data.get("targets_ms")  # absent from files written before the cap
+        adapter.targets_ms = None if targets is None else {int(k): float(v) for k, v in targets.items()}
         return adapter
 
     def __repr__(self) -> str:

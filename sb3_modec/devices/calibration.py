@@ -289,6 +289,7 @@ def fit_percentile_adapter(
     adapter.spread = targets.spread
     adapter.noise_model = targets.model
     adapter.excess_ms = targets.excess_ms
+    adapter.targets_ms = dict(targets.targets_ms)
     return adapter, targets
 
 

@@ -80,6 +80,7 @@ class OnlineDeviceAdapter(DeviceAdapter):
         self._bias, self._slopes = adapter._bias, adapter._slopes.copy()
         self.reference_ms = dict(adapter.reference_ms)
         self.spread = float(adapter.spread)
+        self.targets_ms = None if adapter.targets_ms is None else dict(adapter.targets_ms)
         assert adapter.latency_range_ms is not None and adapter.min_budget_ms is not None
         self._base_range = adapter.latency_range_ms
         self._base_min_budget = adapter.min_budget_ms
@@ -134,6 +135,12 @@ class OnlineDeviceAdapter(DeviceAdapter):
         low, high = self._base_range
         self.latency_range_ms = (low * self.scale + self.shift, high * self.scale + self.shift)
         self.min_budget_ms = self._base_min_budget * self.scale + self.shift
+
+    def calibrated_targets(self) -> Optional[dict[int, float]]:
+        """The calibration's targets under the current refit, ``scale * c_K + shift`` (they cap K as pi_da's)."""
+        if self.targets_ms is None:
+            return None
+        return {k: self.scale * target + self.shift for k, target in self.targets_ms.items()}
 
     def observe(self, k: int, latency_ms: float) -> None:
         """
