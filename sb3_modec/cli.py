@@ -222,7 +222,9 @@ def compare(args: argparse.Namespace) -> None:
     """Train an experiment's methods x seeds as Ray Tune trials, evaluate them and write the tables over seeds."""
     from sb3_modec.compare import run_comparison  # imports Ray (the compare extra) only for this command
 
-    run = run_comparison(args.experiment, args.output, address=args.address, max_failures=args.max_failures)
+    run = run_comparison(
+        args.experiment, args.output, address=args.address, max_failures=args.max_failures, command=args.command_line
+    )
     print(run.report.read_text())
     print(f"Report and JSON written to {run.report.parent}")
     if run.trials.failed:

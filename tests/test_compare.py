@@ -58,10 +58,12 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert set(results["per_seed"]) == {"0"}
     assert list(output.glob("success_vs_budget_*.png"))
 
-    second = run_comparison(path, output, num_cpus=1, verbose=0)
+    second = run_comparison(path, output, num_cpus=1, verbose=0, command="python -m sb3_modec compare tiny.yml")
     assert second.trials.trained == [] and sorted(second.trials.finished) == sorted(first.trials.finished)
     rerun = yaml.safe_load(second.results.read_text())
     assert rerun["aggregated"] == results["aggregated"]
+    assert rerun["command"] == "python -m sb3_modec compare tiny.yml"
+    assert "Command: `python -m sb3_modec compare tiny.yml`" in second.report.read_text()
 
 
 @pytest.mark.parametrize(

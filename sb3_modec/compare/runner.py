@@ -47,6 +47,7 @@ def run_comparison(
     num_cpus: Optional[int] = None,
     max_failures: int = 1,
     verbose: int = 1,
+    command: Optional[str] = None,
 ) -> ComparisonRun:
     """
     Run a comparison (see the module docstring); the experiment file is checked before anything starts.
@@ -57,7 +58,9 @@ def run_comparison(
     :param num_cpus: CPUs of a local Ray (default: the machine's cores)
     :param max_failures: Retries of a failed trial
     :param verbose: 0 silent, 1 progress (Tune's and the evaluation's)
+    :param command: The command line recorded in the report and the JSON (default: this process's ``sys.argv``)
     """
+    command = shlex.join(sys.argv) if command is None else command
     experiment = load_experiment(experiment_path)
     folder = Path(output) if output is not None else Path("comparisons") / experiment.name
     folder.mkdir(parents=True, exist_ok=True)
@@ -73,7 +76,7 @@ def run_comparison(
         json.dump(
             {
                 "experiment": str(experiment_path),
-                "command": shlex.join(sys.argv),
+                "command": command,
                 "trials": {name: spec.folder for name, spec in outcome.finished.items()},
                 "failed_trials": outcome.failed,
                 "trained_now": outcome.trained,
@@ -86,7 +89,7 @@ def run_comparison(
             indent=2,
         )
     report_path = folder / "report.md"
-    report_path.write_text(_report(experiment, experiment_path, outcome, cells, evaluation_s, plots, per_seed))
+    report_path.write_text(_report(experiment, experiment_path, outcome, cells, evaluation_s, plots, per_seed, command))
     return ComparisonRun(experiment, outcome, report_path, results_path, evaluation_s)
 
 
@@ -98,12 +101,13 @@ def _report(
     evaluation_s: float,
     plots: list[Path],
     per_seed: dict,
+    command: str,
 ) -> str:
     """The Markdown report of a comparison."""
     lines = [
         f"# Comparison `{experiment.name}` on {experiment.env}",
         "",
-        f"Command: `{shlex.join(sys.argv)}` (experiment file `{experiment_path}`).",
+        f"Command: `{command}` (experiment file `{experiment_path}`).",
         "",
         f"- Trials: {len(outcome.finished)} finished ({len(outcome.trained)} trained by this invocation in "
         f"{outcome.wall_s:.0f} s wall clock), {len(outcome.failed)} failed; {experiment.n_timesteps} env steps each, "
