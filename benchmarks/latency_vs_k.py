@@ -46,6 +46,8 @@ TARGETS = {
     "speedup 2x": "deployed N/4 >= 2x full",
 }
 ENV_ID = "sb3_modec/ToyReach-v0"
+#: Widest modules timed with prepacked sessions too (``ModularRuntime(prepack=True)``: a packed weight copy per session)
+PREPACKED_MAX_WIDTH = 256
 
 
 def machine_load() -> str:
@@ -82,15 +84,20 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         export_runtime(policy, folder, num_states=1, max_masks=1, check=0)
         runtime = ModularRuntime(folder, masks=[])
+        # ONNX Runtime's own packed copy of each session's Gemm weights (one copy per session: memory grows with the
+        # sessions, so only for widths up to PREPACKED_MAX_WIDTH)
+        prepacked = ModularRuntime(folder, masks=[], prepack=True) if width <= PREPACKED_MAX_WIDTH else None
         onnx_selector = ModularRuntime(folder, masks=[], selector="onnx")
         selector_timings: dict[str, list[float]] = {"numpy": [], "onnx": []}
         selected = {k: runtime.select(observation, task, k) for k in range(1, n + 1)}  # pi_ms's masks on this state
         runtime.prepare([mask for k in masks for mask in masks[k]] + list(selected.values()) + [np.ones(n, bool)])
+        if prepacked is not None:
+            prepacked.prepare([mask for k in masks for mask in masks[k]])
         modules = [
             net.module_weights[layer][j].detach().numpy() for layer in range(net.num_layers) for j in range(net.num_modules)
         ]
         x = np.random.default_rng(seed).standard_normal((1, width)).astype(np.float32)
-        columns = ("runtime", "eager", "floor", "deployed")
+        columns = ("runtime", "prepacked", "eager", "floor", "deployed")
         timings = {column: {k: [] for k in masks} for column in columns}
         full_timings: list[float] = []
         torch_masks = {k: [th.as_tensor(mask, dtype=th.float32) for mask in masks[k]] for k in masks}
@@ -106,6 +113,8 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                             ("eager", lambda mask=torch_masks[k][index]: actor(obs, deterministic=True, mask=mask)),
                             ("floor", lambda weights=floor_weights[k][index]: floor_call(x, weights)),
                         )
+                        if prepacked is not None:
+                            calls += (("prepacked", lambda mask=mask: prepacked.run_actor(observation, task, mask)),)
                         for column, call in calls:
                             start = time.perf_counter()
                             call()
@@ -126,7 +135,10 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                     if not warm:
                         selector_timings[name].append(time.perf_counter() - start)
         assert runtime.misses == 0
-    medians = {column: {k: float(np.median(values)) * 1e6 for k, values in per_k.items()} for column, per_k in timings.items()}
+    medians = {
+        column: {k: float(np.median(values)) * 1e6 for k, values in per_k.items() if values}
+        for column, per_k in timings.items()
+    }
     flops = {k: float(np.mean([net.flops(th.as_tensor(mask, dtype=th.float32)) for mask in masks[k]])) for k in masks}
     selectors = {name: float(np.median(values)) * 1e6 for name, values in selector_timings.items()}
     return dict(medians=medians, flops=flops, full_deployed=float(np.median(full_timings)) * 1e6, n=n, selectors=selectors)
@@ -143,16 +155,18 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
     medians, flops, n = result["medians"], result["flops"], result["n"]
     quarter = n // 4
     runtime, eager, floor, deployed = (medians[c] for c in ("runtime", "eager", "floor", "deployed"))
+    prepacked = medians.get("prepacked") or {}
     lines = [
         f"## module width {width}",
         "",
-        "| K | runtime (us) | runtime / K=N | eager torch (us) | floor (us) | runtime / floor | FLOPs (MACs) | FLOPs / K=N | "
-        "deployed pass with pi_ms (us) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| K | runtime (us) | runtime / K=N | prepacked runtime (us) | eager torch (us) | floor (us) | runtime / floor | "
+        "FLOPs (MACs) | FLOPs / K=N | deployed pass with pi_ms (us) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k in sorted(runtime):
+        packed = f"{prepacked[k]:.1f}" if k in prepacked else "-"
         lines.append(
-            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {eager[k]:.1f} | {floor[k]:.1f} | "
+            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {packed} | {eager[k]:.1f} | {floor[k]:.1f} | "
             f"{runtime[k] / floor[k]:.2f} | {flops[k]:.0f} | {flops[k] / flops[n]:.2f} | {deployed[k]:.1f} |"
         )
     flops_ratio, latency_ratio = flops[quarter] / flops[n], runtime[quarter] / runtime[n]
@@ -183,12 +197,20 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
         f"- eager torch median monotone in K: {verdict(eager_monotone)}"
         + (f" (exceeded after K = {eager_bad})" if eager_bad else "")
         + ".",
+        *(
+            [
+                f"- prepacked runtime: latency(K = N/4) / latency(K = N) = {prepacked[quarter] / prepacked[n]:.2f}, "
+                f"latency(K = N) / floor(K = N) = {prepacked[n] / floor[n]:.2f}."
+            ]
+            if prepacked
+            else []
+        ),
         f"- deployed pass with pi_ms at K = N/4: {deployed[quarter]:.1f} us; the full net's deployed pass (every module, no "
         f"selector, its own session): {result['full_deployed']:.1f} us; speed-up {speedup:.2f}x.",
         f"- selector alone (pi_ms's scores and top-K, K = N/4): numpy {result['selectors']['numpy']:.1f} us, ONNX Runtime "
         f"session {result['selectors']['onnx']:.1f} us.",
         f"- where the runtime's time goes: a fixed part of about {runtime[1] - floor[1]:.0f} us (runtime(K=1) - floor(K=1): "
-        f"the routing network, the action head and the session call, ~50 operators), then "
+        f"f(s), the module's mixing, the action head and the session call: K = 1 runs no routing), then "
         f"{(runtime[n] - runtime[1]) / (n - 1):.1f} us per added module against the floor's "
         f"{(floor[n] - floor[1]) / (n - 1):.1f} us.",
         "",
@@ -236,6 +258,8 @@ def main() -> None:
         "",
         "- **runtime**: the deployment runtime (`sb3_modec.runtime.ModularRuntime.run_actor`): the ONNX Runtime session "
         "specialised for the mask, which runs only the selected modules (one Gemm each, weights shared, not copied);",
+        f"- **prepacked runtime** (widths <= {PREPACKED_MAX_WIDTH}): the same with `ModularRuntime(prepack=True)`, ONNX "
+        "Runtime's packed copy of each session's weights (faster `Gemm`s, but one copy of its modules per session);",
         "- **eager torch**: `MoDeCActor(obs, deterministic=True, mask=mask)` (the training / `predict` path);",
         "- **floor**: the selected modules' matmuls alone, one numpy `x @ W` per module on the same weights, batch 1;",
         "- **deployed pass with pi_ms**: `ModularRuntime.act`: pi_ms's scores (its own session), the top-K in numpy, "
