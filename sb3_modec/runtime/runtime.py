@@ -91,6 +91,8 @@ class ModularRuntime:
     """
     Batch-1 deployed pass of an exported MoDeC policy: pi_ms's top-K mask, then only the selected modules.
 
+    Not thread-safe: the sessions share input and output buffers (one runtime per control thread).
+
     :param folder: Folder written by ``python -m sb3_modec export``
     :param threads: ONNX Runtime intra-op threads (1: the deployment setting, and the fastest at batch 1)
     :param masks: Masks to build sessions for when loading: ``None`` (default) the masks the export saw pi_ms pick,
@@ -145,7 +147,14 @@ class ModularRuntime:
         self._selector_input = np.zeros(self.observation_dim + self.num_tasks + 1, np.float32)
         self._selector_hidden = [np.empty(weight.shape[1], np.float32) for weight, _ in self._selector_layers]
         self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
-        self._sessions: dict[bytes, ort.InferenceSession] = {}  # keyed by the (N,) bool mask's bytes
+        # Every mask session reads its inputs from, and writes its action to, these buffers (bound once per session:
+        # ``run_with_iobinding`` skips the per-call conversion of a feed dict, a few us of a step of tens)
+        self._observation_buffer = np.zeros((1, self.observation_dim), np.float32)
+        self._task_buffer = np.zeros((1, self.num_tasks), np.float32)
+        self._action_buffer = np.zeros((1, self.action_dim), np.float32)
+        self._bound = [self._value(buffer) for buffer in (self._observation_buffer, self._task_buffer, self._action_buffer)]
+        # the session of each (N,) bool mask, by the mask's bytes, with its binding to the buffers
+        self._sessions: dict[bytes, tuple[ort.InferenceSession, ort.IOBinding]] = {}
         self._selector = ort.InferenceSession(
             str(self.folder / SELECTOR_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
@@ -230,7 +239,7 @@ class ModularRuntime:
             built += 1
         return built
 
-    def _specialise(self, mask: np.ndarray) -> ort.InferenceSession:
+    def _specialise(self, mask: np.ndarray) -> tuple[ort.InferenceSession, ort.IOBinding]:
         """The session of one mask: its count pattern's template with the slots bound to the selected modules."""
         layer_mask = mask.reshape(self.num_layers, self.num_modules)
         pattern = self._pattern(mask)
@@ -261,9 +270,14 @@ class ModularRuntime:
             "observation": np.zeros((1, self.observation_dim), np.float32),
             "task": np.zeros((1, self.num_tasks), np.float32),
         }
+        binding = session.io_binding()
+        for name, value in zip(("observation", "task"), self._bound):
+            binding.bind_ortvalue_input(name, value)
+        binding.bind_ortvalue_output("action", self._bound[2])
         for _ in range(2):  # the first runs allocate; an episode's first call of this mask must not pay for that
             session.run(None, feed)
-        return session
+            session.run_with_iobinding(binding)
+        return session, binding
 
     def _value(self, array: np.ndarray) -> ort.OrtValue:
         value = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array))
@@ -333,9 +347,12 @@ class ModularRuntime:
 
     def _run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
         self.calls += 1
-        session = self._sessions.get(mask.tobytes())
-        if session is not None:
-            return session.run(None, {"observation": observation, "task": task})[0][0]
+        bound = self._sessions.get(mask.tobytes())
+        if bound is not None:
+            np.copyto(self._observation_buffer, observation)
+            np.copyto(self._task_buffer, task)
+            bound[0].run_with_iobinding(bound[1])
+            return self._action_buffer[0].copy()
         self.misses += 1
         self.missed_masks.add(mask_key(mask))
         if not self._warned:
