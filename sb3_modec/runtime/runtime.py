@@ -144,8 +144,11 @@ class ModularRuntime:
         self._selector_layers = [(self._arrays[f"sel{i}.w"], self._arrays[f"sel{i}.b"]) for i in range(count)]
         if not self._selector_layers:
             raise ValueError(f"{self.folder}: the weights hold no selector layers (sel0.w ...)")
-        self._selector_input = np.zeros(self.observation_dim + self.num_tasks + 1, np.float32)
-        self._selector_hidden = [np.empty(weight.shape[1], np.float32) for weight, _ in self._selector_layers]
+        # The numpy selector's buffers: each layer's input ends with a 1 that multiplies the bias row of its
+        # weights (W stacked on b), so a layer is one np.dot, then the ReLU, in place
+        self._selector_weights = [np.vstack([weight, bias[None]]) for weight, bias in self._selector_layers]
+        self._selector_input = np.ones(self.observation_dim + self.num_tasks + 2, np.float32)
+        self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight, _ in self._selector_layers]
         self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
         # Every mask session reads its inputs from, and writes its action to, these buffers (bound once per session:
         # ``run_with_iobinding`` skips the per-call conversion of a feed dict, a few us of a step of tens)
@@ -318,16 +321,16 @@ class ModularRuntime:
         else:  # in place, in buffers allocated once: numpy's per-call overhead is most of this MLP's time
             x = self._selector_input
             x[: self.observation_dim] = observation[0]
-            x[self.observation_dim : -1] = task[0]
-            x[-1] = fraction[0, 0]
-            last = len(self._selector_layers) - 1
-            for index, ((weight, bias), out) in enumerate(zip(self._selector_layers, self._selector_hidden)):
+            x[self.observation_dim : -2] = task[0]
+            x[-2] = fraction[0, 0]
+            last = len(self._selector_weights) - 1
+            for index, (weight, hidden) in enumerate(zip(self._selector_weights, self._selector_hidden)):
+                out = hidden[:-1]
                 np.dot(x, weight, out=out)
-                out += bias
                 if index < last:
                     np.maximum(out, 0.0, out=out)
-                x = out
-            indices = np.argpartition(x, self.total_modules - k)[self.total_modules - k :]
+                x = hidden
+            indices = np.argpartition(out, self.total_modules - k)[self.total_modules - k :]
         mask = np.zeros(self.total_modules, dtype=bool)
         mask[indices] = True
         return mask
