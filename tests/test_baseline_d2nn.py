@@ -144,8 +144,9 @@ def test_bad_inputs_raise(trained_model):
         trained_model.predict({key: obs[0][key] for key in ("observation", "task")})
     with pytest.raises(ValueError, match="one observation"):
         trained_model.policy.configuration(stack_observations(obs))
-    with pytest.raises(ValueError, match="smallest feasible target_budget is 5"):
-        make_model(target_budget=4)
+    # the cheapest configuration (one module: no routing runs) costs 1/8 of the full pass
+    with pytest.raises(ValueError, match="smallest feasible target_budget is 2"):
+        make_model(target_budget=1)
     for target in (0, 17, 2.5):
         with pytest.raises(ValueError, match=r"target_budget must be an integer module budget in 1\.\.16"):
             make_model(target_budget=target)
