@@ -110,7 +110,8 @@ class MoDeCPhaseCallback(BaseCallback):
             assert isinstance(replayed, dict)
             obs = {key: th.cat([obs[key], replayed[key].float()]) for key in obs}
         samples = model.ims_samples_per_state
-        # bar-pi_base's action once per state, then R selections per state (leave-one-out baseline), state by state
+        # bar-pi_base's action once per state, then R selections per state (leave-one-out baseline) for all states at
+        # once: each pick step is one pi_ims call on every row, the rewards one masked pass (tests/test_ims_batching.py)
         target = reference_actions(policy.pretrained_actor, obs["observation"].flatten(1), obs["task"])
         target = target.repeat_interleave(samples, dim=0)
         observation = obs["observation"].flatten(1).repeat_interleave(samples, dim=0)
