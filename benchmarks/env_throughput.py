@@ -100,7 +100,7 @@ PHASES: dict[str, dict[str, int]] = {
 #: breakdown label -> the (end of the source path, function name) pairs whose cumulative time is reported
 PROFILED: dict[str, tuple[tuple[str, str], ...]] = {
     "learn (all)": (("stable_baselines3/common/off_policy_algorithm.py", "learn"),),
-    "gradient step (train)": (("sb3_modec/modec/modec.py", "train"), ("stable_baselines3/sac/sac.py", "train")),
+    "gradient step (train)": (("sb3_modec/common/multitask_sac.py", "train"), ("stable_baselines3/sac/sac.py", "train")),
     "  L_RG forward (eq. 9)": (("sb3_modec/modec/modec.py", "regularization_loss"),),
     "pi_ims update (callback)": (("sb3_modec/modec/phases.py", "_joint_step"),),
     "  selection rewards (eq. 6)": (("sb3_modec/modec/ims_training.py", "selection_rewards"),),

@@ -8,8 +8,11 @@ must agree on fixed seeds: same picks, masks and log-probabilities, same rewards
 
 import pytest
 import torch as th
+from helpers import TINY_POLICY
 
-from sb3_modec.modec.ims_training import reference_actions, selection_rewards
+from sb3_modec import MoDeC, make_modec_env
+from sb3_modec.modec.ims_training import masked_action_distances, reference_actions, selection_rewards
+from sb3_modec.nets.masks import random_mask
 from sb3_modec.nets.selectors import IterativeModuleSelector
 
 STATES, SELECTIONS = 6, 4
@@ -109,3 +112,25 @@ def test_batched_selection_rewards_equal_the_per_prefix_passes(tiny_model, seed)
             previous = distance
         assert final_distance[row].item() == pytest.approx(previous, abs=1e-5)
         assert th.all(rewards[row, count:] == 0)
+
+
+@pytest.mark.parametrize("layers,modules", [(4, 4), (8, 8)])  # 8 x 8: 64 mask bits, too many for one int64 key
+def test_deduplicated_distances_equal_one_pass_per_pair(layers, modules):
+    """Duplicate (state, mask) pairs are run once and the routing once per state; the distances are unchanged."""
+    policy_kwargs = dict(TINY_POLICY, num_layers=layers, num_modules=modules)
+    model = MoDeC("MultiInputPolicy", make_modec_env("sb3_modec/ToyReach-v0", num_modules=layers * modules), seed=0,
+                  policy_kwargs=policy_kwargs)  # fmt: skip
+    actor, total = model.policy.actor, layers * modules
+    observation, task, k = joint_rows(model.policy, 0)
+    generator = th.Generator().manual_seed(0)
+    masks = random_mask(th.randint(1, total + 1, (k.shape[0] * 3,), generator=generator), total, generator)
+    masks = masks.view(k.shape[0], 3, total)
+    masks[1::2, 1] = masks[1::2, 0]  # duplicates within a row, and across the R rows of one state
+    target = th.randn(k.shape[0], actor.action_space.shape[0], generator=generator)
+    distances = masked_action_distances(actor, target, observation, task, masks)
+    for row in range(k.shape[0]):
+        obs = {"observation": observation[row : row + 1], "task": task[row : row + 1]}
+        for column in range(3):
+            with th.no_grad():
+                action = actor.deterministic_action(obs, masks[row, column])
+            assert distances[row, column].item() == pytest.approx(float((target[row] - action[0]).norm()), abs=1e-5)

@@ -126,12 +126,12 @@ def test_distances_run_each_distinct_state_and_mask_once(trained):
     masks = random_mask(th.full((24,), 4), policy.total_modules, th.Generator().manual_seed(2))
     masks[1::3] = masks[0::3]  # per state: two selections share their mask, the third differs
     batch_sizes = []
-    hook = policy.actor.base_net.register_forward_pre_hook(lambda _, args: batch_sizes.append(args[0].shape[0]))
+    hook = policy.actor.base_net.register_forward_pre_hook(lambda _, args: batch_sizes.append((len(args[0]), len(args[2]))))
     try:
         distances = action_distances(policy.actor, policy.pretrained_actor, observation, task, masks.unsqueeze(1))
     finally:
         hook.remove()
-    assert batch_sizes == [16]  # 8 states x 2 distinct masks
+    assert batch_sizes == [(8, 16)]  # one pass: the routing of 8 states, 8 states x 2 distinct masks
     with th.no_grad():
         target = policy.pretrained_actor.deterministic_action({"observation": observation, "task": task})
         expected = th.stack(

@@ -56,6 +56,33 @@ def test_per_sample_masks_match_single_masks():
         assert th.allclose(dense[row], net(obs[row : row + 1], task[row : row + 1], masks[row])[0], atol=1e-8)
 
 
+def test_per_sample_pass_gradients_match_single_mask_passes():
+    """The per-sample path (each module on the rows that select it) has the gradients of batch-1 sparse passes."""
+    th.manual_seed(0)
+    net = SoftModularNet(OBS_DIM, NUM_TASKS, module_width=16)  # float32, as in training
+    obs, task = (tensor.float() for tensor in make_inputs(8))
+    masks = random_mask(th.tensor([1, 2, 3, 5, 8, 12, 15, 16]), net.total_modules, th.Generator().manual_seed(3))
+    masks[1] = mask_with(net, [4, 13]).float()  # layers 0 and 2 bypassed in this row
+    net.zero_grad()
+    net(obs, task, masks).square().sum().backward()
+    batched = {name: parameter.grad.clone() for name, parameter in net.named_parameters()}
+    net.zero_grad()
+    for row in range(8):
+        net(obs[row : row + 1], task[row : row + 1], masks[row]).square().sum().backward()
+    for name, parameter in net.named_parameters():
+        assert th.allclose(batched[name], parameter.grad, atol=1e-5), name
+
+
+def test_state_index_runs_several_masks_per_state():
+    net = make_net(module_width=16)
+    obs, task = make_inputs(3)
+    index = th.tensor([0, 0, 2, 1, 2, 2])
+    masks = random_mask(th.tensor([1, 4, 9, 16, 2, 7]), net.total_modules, th.Generator().manual_seed(0)).double()
+    assert th.allclose(net(obs, task, masks, state_index=index), net(obs[index], task[index], masks), atol=1e-10)
+    with pytest.raises(ValueError, match="state_index"):
+        net(obs, task, masks[0], state_index=index)
+
+
 def test_mask_changes_output_and_full_mask_is_default():
     net = make_net(module_width=16)
     obs, task = make_inputs()

@@ -54,7 +54,9 @@ def masked_action_distances(
     Dist(m) = || target - pi_base(s, task, m) || for a stack of masks per state (no gradient).
 
     Identical (state, task, mask) inputs are run once: the R selections from one state often share their first
-    picks (all of them, once pi_ims is confident), so the masked passes are deduplicated before the actor runs.
+    picks (all of them, once pi_ims is confident), so the masked passes are deduplicated before the actor runs (on
+    integer keys: the state's index among the distinct states and the mask's bits), and the routing, which the mask
+    does not change, runs once per distinct state.
 
     :param actor: The base actor pi_base, run with the masks
     :param target: (B, action_dim) target actions (see :func:`reference_actions`)
@@ -64,17 +66,27 @@ def masked_action_distances(
     :param valid: Optional (B, S) bool: only these (state, mask) pairs are run, the others get distance 0
     :return: (B, S) distances
     """
-    batch_size, steps, _ = masks.shape
+    batch_size, steps, num_modules = masks.shape
     if valid is None:
         valid = th.ones(batch_size, steps, dtype=th.bool, device=masks.device)
     rows, columns = valid.nonzero(as_tuple=True)
-    obs_dim, task_dim = observation.shape[1], task.shape[1]
-    pairs = th.cat([observation[rows], task[rows], masks[rows, columns]], dim=1)
-    inputs, inverse = th.unique(pairs, dim=0, return_inverse=True)
-    with th.no_grad():
-        obs = {"observation": inputs[:, :obs_dim], "task": inputs[:, obs_dim : obs_dim + task_dim]}
-        masked = actor.deterministic_action(obs, inputs[:, obs_dim + task_dim :])[inverse]
     distances = th.zeros(batch_size, steps, device=masks.device)
+    if rows.numel() == 0:
+        return distances
+    states, state_of_row = th.unique(th.cat([observation, task], dim=1), dim=0, return_inverse=True)
+    pair_states, pair_masks = state_of_row[rows], masks[rows, columns]
+    if num_modules + states.shape[0].bit_length() <= 62:  # (state, mask) as one int64 key
+        bits = 1 << th.arange(num_modules, device=masks.device)
+        keys = pair_states * (1 << num_modules) + (pair_masks.long() * bits).sum(dim=1)
+        _, inverse = th.unique(keys, return_inverse=True)
+    else:
+        _, inverse = th.unique(th.cat([pair_states.unsqueeze(1).float(), pair_masks], dim=1), dim=0, return_inverse=True)
+    first = th.empty(int(inverse.max()) + 1, dtype=th.long, device=masks.device)
+    first.scatter_(0, inverse, th.arange(inverse.shape[0], device=masks.device))  # one pair per distinct input
+    obs_dim = observation.shape[1]
+    with th.no_grad():
+        obs = {"observation": states[:, :obs_dim], "task": states[:, obs_dim:]}
+        masked = actor.deterministic_action(obs, pair_masks[first], state_index=pair_states[first])[inverse]
     distances[rows, columns] = (masked - target[rows]).norm(dim=-1)
     return distances
 

@@ -100,15 +100,19 @@ class MoDeCActor(BasePolicy):
         """Number of modules N of the base net."""
         return self.base_net.total_modules
 
-    def get_action_dist_params(self, obs: PyTorchObs, mask: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
+    def get_action_dist_params(
+        self, obs: PyTorchObs, mask: th.Tensor | None = None, state_index: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
         """
         Mean and log std of the action distribution with this module mask.
 
         :param obs: Dict observation batch
         :param mask: (N,) or (B, N) module mask, ``None`` for every module
+        :param state_index: Optional (P,) indices into the batch's states for a (P, N) mask (several masks per
+            state, see :meth:`sb3_modec.nets.soft_modular.SoftModularNet.forward`)
         """
         assert isinstance(obs, dict)
-        latent = self.base_net(obs["observation"].flatten(1).float(), obs["task"].float(), mask)
+        latent = self.base_net(obs["observation"].flatten(1).float(), obs["task"].float(), mask, state_index)
         log_std = th.clamp(self.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
         return self.mu(latent), log_std
 
@@ -120,9 +124,11 @@ class MoDeCActor(BasePolicy):
         mean_actions, log_std = self.get_action_dist_params(obs, mask)
         return self.action_dist.log_prob_from_params(mean_actions, log_std)
 
-    def deterministic_action(self, obs: PyTorchObs, mask: th.Tensor | None = None) -> th.Tensor:
+    def deterministic_action(
+        self, obs: PyTorchObs, mask: th.Tensor | None = None, state_index: th.Tensor | None = None
+    ) -> th.Tensor:
         """Squashed mean action pi_base(s, task, m), the action the paper's Dist() and L_RG compare."""
-        mean_actions, _ = self.get_action_dist_params(obs, mask)
+        mean_actions, _ = self.get_action_dist_params(obs, mask, state_index)
         return th.tanh(mean_actions)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:

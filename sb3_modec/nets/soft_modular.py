@@ -144,25 +144,42 @@ class SoftModularNet(nn.Module):
                 final_weights = th.softmax(logits, dim=-1)
         return F.relu(encoded), probs, final_weights
 
-    def forward(self, observation: th.Tensor, task: th.Tensor, mask: th.Tensor | None = None) -> th.Tensor:
+    def forward(
+        self, observation: th.Tensor, task: th.Tensor, mask: th.Tensor | None = None, state_index: th.Tensor | None = None
+    ) -> th.Tensor:
         """
         Run the masked network.
 
         :param observation: States, shape (B, observation_dim)
         :param task: Task one-hots, shape (B, num_tasks)
         :param mask: Module mask of shape (N,) (one for the batch: only the selected modules are computed) or
-            (B, N) (one per sample: dense masked pass); ``None`` means every module
-        :return: Latent output of shape (B, output_dim)
+            (B, N) (one per sample: each module runs on the rows that select it); ``None`` means every module
+        :param state_index: Optional (P,) indices into the B states: then ``mask`` is (P, N), row i runs state
+            ``state_index[i]`` with mask i, and the routing (which the mask does not change) runs once per state
+        :return: Latent output of shape (B, output_dim), or (P, output_dim) with ``state_index``
         """
         stream, probs, final_weights = self.routing(observation, task)
-        if mask is None:
-            mask = self.full_mask(observation.device)
-        mask = self.check_mask(mask, observation.shape[0])
-        if mask.dim() == 1:
-            latent = self._sparse_forward(stream, probs, final_weights, mask)
+        if state_index is not None:
+            if mask is None or mask.dim() != 2 or state_index.dim() != 1:
+                raise ValueError("state_index needs (P,) indices and a (P, N) mask per row")
+            stream, final_weights = stream[state_index], final_weights[state_index]
+            probs = [prob[state_index] for prob in probs]
+        if mask is None:  # m_full: every module of every layer, no masking or renormalisation of the routing
+            latent = self._full_forward(stream, probs, final_weights)
         else:
-            latent = self._dense_forward(stream, probs, final_weights, mask)
+            mask = self.check_mask(mask, stream.shape[0])
+            if mask.dim() == 1:
+                latent = self._sparse_forward(stream, probs, final_weights, mask)
+            else:
+                latent = self._dense_forward(stream, probs, final_weights, mask)
         return self.output_layer(latent)
+
+    def _full_forward(self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor) -> th.Tensor:
+        """Every module (soft modularization itself): a softmax row already sums to one, nothing is renormalised."""
+        sources = self._run_modules(0, None, stream.unsqueeze(1).expand(-1, self.num_modules, -1))
+        for layer in range(1, self.num_layers):
+            sources = self._run_modules(layer, None, F.relu(th.bmm(probs[layer - 1], sources)))
+        return F.relu(th.bmm(final_weights.unsqueeze(1), sources).squeeze(1))
 
     @staticmethod
     def _mix(weights: th.Tensor, sources: th.Tensor, active: th.Tensor) -> th.Tensor:
@@ -245,23 +262,64 @@ class SoftModularNet(nn.Module):
     def _dense_forward(
         self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor, mask: th.Tensor
     ) -> th.Tensor:
-        """One mask per sample: run every module, mask and renormalise the routing per sample."""
+        """
+        One mask per sample: each module runs only on the rows that select it, routing masked per sample.
+
+        A layer's active (row, module) pairs are gathered module by module and each module runs one ``addmm`` on
+        its rows (the prefixes of the joint phase select a few modules each, so this computes a fraction of a
+        dense pass and its backward pass only that fraction). An inactive slot's output is zero, which the next
+        mixing weighs by zero, so the numbers are those of a dense pass masked afterwards; a bypassed row passes
+        its routed inputs on in all ``M`` slots.
+        """
         batch_size = stream.shape[0]
         layer_mask = mask.view(batch_size, self.num_layers, self.num_modules)
-        sources = stream.unsqueeze(1).expand(-1, self.num_modules, -1)
         active = th.ones(batch_size, self.num_modules, device=mask.device)
+        sources = stream  # the first layer's single source, shared by its modules
         for layer in range(self.num_layers):
             if layer == 0:
                 inputs = sources
             else:
                 inputs = F.relu(self._mix(probs[layer - 1], sources, active))
-            sources = self._run_modules(layer, None, inputs)
             active = layer_mask[:, layer]
-            bypass = active.sum(-1, keepdim=True) == 0  # (B, 1)
-            if th.jit.is_tracing() or bool(bypass.any()):  # skip the selects when no row bypasses (not traceable)
-                sources = th.where(bypass.unsqueeze(-1), inputs, sources)
-                active = th.where(bypass, th.ones_like(active), active)
+            bypass = active.sum(-1) == 0  # (B,)
+            sources = self._run_modules_per_sample(layer, inputs, active, bypass)
+            if bool(bypass.any()):
+                active = th.where(bypass.unsqueeze(-1), th.ones_like(active), active)
         return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1))
+
+    def _run_modules_per_sample(self, layer: int, inputs: th.Tensor, active: th.Tensor, bypass: th.Tensor) -> th.Tensor:
+        """
+        Run each module of one layer on the rows whose mask selects it.
+
+        :param layer: Layer index
+        :param inputs: (B, M, in) routed input of each module slot, or (B, in) shared by the slots (the first layer)
+        :param active: (B, M) 0/1 mask of the layer's modules per row
+        :param bypass: (B,) rows with no active module in this layer (their slots pass ``inputs`` on)
+        :return: (B, M, out) module outputs, zero in inactive slots, ``inputs`` in bypassed rows
+        """
+        batch_size, num_modules = inputs.shape[0], self.num_modules
+        shared = inputs.dim() == 2
+        if shared:
+            inputs = inputs.unsqueeze(1).expand(-1, num_modules, -1)
+        if bool(active.all()):  # every row runs every module: the batched matmul of the full layer
+            return self._run_modules(layer, None, inputs)
+        pairs = active.t().reshape(-1).nonzero().squeeze(-1)  # module-major: module j's rows are contiguous
+        rows = pairs % batch_size
+        if shared:
+            gathered = inputs[:, 0].index_select(0, rows)
+        else:
+            gathered = inputs.reshape(batch_size * num_modules, -1).index_select(0, rows * num_modules + pairs // batch_size)
+        counts = active.sum(0).long().tolist()
+        pieces = gathered.split(counts)
+        # unbind, not indexing: the backward pass then builds the layer's weight gradient once, not once per module
+        weights, biases = self.module_weights[layer].unbind(0), self.module_biases[layer].unbind(0)
+        outputs = [th.addmm(biases[module], piece, weights[module]) for module, piece in enumerate(pieces) if counts[module]]
+        base = inputs * bypass.view(-1, 1, 1) if bool(bypass.any()) else th.zeros_like(inputs)
+        if not outputs:
+            return base
+        slots = rows * num_modules + pairs // batch_size  # in the (B * M, out) rows of the output
+        flat = base.reshape(batch_size * num_modules, -1).index_copy(0, slots, th.cat(outputs))
+        return flat.view(batch_size, num_modules, -1)
 
     def _layer_counts(self, mask: th.Tensor | None) -> list[int]:
         """Number of selected modules per layer of an (N,) mask."""
