@@ -33,7 +33,7 @@ def per_state_selection(
         row_picks, row_log_probs, row_prefixes = [], [], []
         for step in range(int(k[row])):
             logits = selector.masked_logits(observation[row : row + 1], task[row : row + 1], k[row : row + 1], chosen)
-            noisy = logits - th.log(-th.log(uniforms[step, row : row + 1].clamp_min(1e-9)))
+            noisy = logits - th.log(-th.log(uniforms[step, row : row + 1].clamp_min(1e-9)))  # Gumbel-max
             pick = int(noisy.argmax(-1))
             row_log_probs.append(float(th.log_softmax(logits, dim=-1)[0, pick]))
             chosen = chosen.clone()
@@ -69,8 +69,8 @@ def test_batched_selection_equals_the_per_state_loop(tiny_model, seed):
     th.manual_seed(seed)
     with th.no_grad():
         masks, picks, prefixes = selector.select(observation, task, k, deterministic=False)
-    th.manual_seed(seed)  # the same draws: select() takes one (rows, N) uniform tensor per pick step
-    uniforms = th.stack([th.rand(rows, selector.num_modules) for _ in range(steps)])
+    th.manual_seed(seed)  # the same draws: select() takes one (max K, rows, N) uniform tensor
+    uniforms = th.rand(steps, rows, selector.num_modules)
     with th.no_grad():
         reference = per_state_selection(selector, observation, task, k, uniforms)
         reference_picks, reference_log_probs, reference_prefixes = reference

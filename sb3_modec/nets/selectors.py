@@ -87,7 +87,11 @@ class IterativeModuleSelector(ModuleSelector):
         :param k: (B,) module budgets
         :param chosen: (B, N) 0/1 mask of the modules chosen so far, m_{0:i-1}
         """
-        logits = self.net(th.cat([self.inputs(observation, task, k), chosen], dim=-1))
+        return self._masked_logits(self.inputs(observation, task, k), chosen)
+
+    def _masked_logits(self, inputs: th.Tensor, chosen: th.Tensor) -> th.Tensor:
+        """:meth:`masked_logits` from the (state, task, K / N) input of :meth:`inputs`, which a selection reuses."""
+        logits = self.net(th.cat([inputs, chosen], dim=-1))
         return logits.masked_fill(chosen > 0.5, float("-inf"))
 
     def log_prob(self, observation: th.Tensor, task: th.Tensor, k: th.Tensor, chosen: th.Tensor, pick: th.Tensor) -> th.Tensor:
@@ -111,7 +115,9 @@ class IterativeModuleSelector(ModuleSelector):
         Build masks with exactly k[b] ones by max(k) sequential picks (eq. 5).
 
         Sampling uses the Gumbel-max trick on :meth:`masked_logits`: an exact draw from the categorical of
-        :meth:`log_prob`, without building a distribution object at every pick.
+        :meth:`log_prob`, without building a distribution object at every pick; the Gumbel noise of all max(k)
+        picks is drawn at once, as one (max K, B, N) uniform tensor. The whole batch picks together: each pick step
+        is one call of the selector net for every row (rows past their k keep their mask).
 
         :param observation: (B, obs) states
         :param task: (B, tasks) task one-hots
@@ -121,13 +127,16 @@ class IterativeModuleSelector(ModuleSelector):
             prefix masks (B, max K, N) m_{0:i} after each pick i
         """
         batch_size, steps = k.shape[0], int(k.max())
+        inputs = self.inputs(observation, task, k)
         chosen = th.zeros(batch_size, self.num_modules, device=k.device)
         picks = th.full((batch_size, steps), -1, dtype=th.long, device=k.device)
         prefixes = th.zeros(batch_size, steps, self.num_modules, device=k.device)
+        if not deterministic:
+            gumbel = -th.log(-th.log(th.rand(steps, batch_size, self.num_modules, device=k.device).clamp_min(1e-9)))
         for step in range(steps):
-            logits = self.masked_logits(observation, task, k, chosen)
+            logits = self._masked_logits(inputs, chosen)
             if not deterministic:
-                logits = logits - th.log(-th.log(th.rand_like(logits).clamp_min(1e-9)))
+                logits = logits + gumbel[step]
             pick = logits.argmax(-1)
             active = step < k
             chosen = chosen + F.one_hot(pick, self.num_modules).float() * active.unsqueeze(-1)
