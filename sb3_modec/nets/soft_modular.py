@@ -318,8 +318,9 @@ class SoftModularNet(nn.Module):
         if not outputs:
             return base
         slots = rows * num_modules + pairs // batch_size  # in the (B * M, out) rows of the output
-        flat = base.reshape(batch_size * num_modules, -1).index_copy(0, slots, th.cat(outputs))
-        return flat.view(batch_size, num_modules, -1)
+        # in place: base is a fresh tensor whose value no backward pass reads
+        base.view(batch_size * num_modules, -1).index_copy_(0, slots, th.cat(outputs))
+        return base
 
     def _layer_counts(self, mask: th.Tensor | None) -> list[int]:
         """Number of selected modules per layer of an (N,) mask."""
