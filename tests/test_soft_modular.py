@@ -73,6 +73,29 @@ def test_per_sample_pass_gradients_match_single_mask_passes():
         assert th.allclose(batched[name], parameter.grad, atol=1e-5), name
 
 
+def test_a_mask_with_a_gradient_gets_the_dense_pass_gradient():
+    """Straight-through masks (pi_ms's RL term): an inactive module's mask entry sees that module's output."""
+    net = make_net(module_width=16)
+    obs, task = make_inputs(4)
+    hard = random_mask(th.tensor([2, 5, 9, 16]), net.total_modules, th.Generator().manual_seed(1)).double()
+    hard[0, :4] = 0.0  # a bypassed first layer
+    mask = hard.clone().requires_grad_(True)
+    net(obs, task, mask).square().sum().backward()
+    reference_mask = hard.clone().requires_grad_(True)
+    stream, probs, final_weights = net.routing(obs, task)
+    layer_mask = reference_mask.view(4, net.num_layers, net.num_modules)
+    sources, active = stream.unsqueeze(1).expand(-1, net.num_modules, -1), th.ones(4, net.num_modules, dtype=th.float64)
+    for layer in range(net.num_layers):  # every module on every row, the mask only in the routing
+        inputs = sources if layer == 0 else th.relu(SoftModularNet._mix(probs[layer - 1], sources, active))
+        active = layer_mask[:, layer]
+        bypass = (active.sum(-1) == 0).view(-1, 1)
+        sources = th.where(bypass.unsqueeze(-1), inputs, net._run_modules(layer, None, inputs))
+        active = th.where(bypass, th.ones_like(active), active)
+    th.relu(SoftModularNet._mix(final_weights.unsqueeze(1), sources, active).squeeze(1)).square().sum().backward()
+    assert th.allclose(mask.grad, reference_mask.grad, atol=1e-10)
+    assert bool((mask.grad[hard == 0] != 0).any())
+
+
 def test_state_index_runs_several_masks_per_state():
     net = make_net(module_width=16)
     obs, task = make_inputs(3)

@@ -270,8 +270,12 @@ class SoftModularNet(nn.Module):
         dense pass and its backward pass only that fraction). An inactive slot's output is zero, which the next
         mixing weighs by zero, so the numbers are those of a dense pass masked afterwards; a bypassed row passes
         its routed inputs on in all ``M`` slots.
+
+        A mask that carries a gradient (pi_ms's straight-through masks, for its RL term) takes the dense pass: every
+        module runs on every row, so the gradient of an inactive module's mask entry sees that module's output.
         """
         batch_size = stream.shape[0]
+        dense = mask.requires_grad
         layer_mask = mask.view(batch_size, self.num_layers, self.num_modules)
         active = th.ones(batch_size, self.num_modules, device=mask.device)
         sources = stream  # the first layer's single source, shared by its modules
@@ -282,7 +286,13 @@ class SoftModularNet(nn.Module):
                 inputs = F.relu(self._mix(probs[layer - 1], sources, active))
             active = layer_mask[:, layer]
             bypass = active.sum(-1) == 0  # (B,)
-            sources = self._run_modules_per_sample(layer, inputs, active, bypass)
+            if dense:
+                full_inputs = inputs if layer > 0 else inputs.unsqueeze(1).expand(-1, self.num_modules, -1)
+                sources = self._run_modules(layer, None, full_inputs)
+                if bool(bypass.any()):
+                    sources = th.where(bypass.view(-1, 1, 1), full_inputs, sources)
+            else:
+                sources = self._run_modules_per_sample(layer, inputs, active, bypass)
             if bool(bypass.any()):
                 active = th.where(bypass.unsqueeze(-1), th.ones_like(active), active)
         return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1))
