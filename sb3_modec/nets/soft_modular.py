@@ -125,7 +125,7 @@ class SoftModularNet(nn.Module):
             whose rows sum to one over the sources; the final mixing weights of shape (B, M)
         """
         encoded = self.state_encoder(observation)
-        embedding = F.relu(encoded * self.task_embedding(task))  # e = f(s) * h(task)
+        embedding = F.relu(encoded * self.task_embedding(task), inplace=True)  # e = f(s) * h(task)
         m = self.num_modules
         hidden = self.routing_hidden(embedding)
         routing_input = F.relu(hidden)
@@ -134,7 +134,7 @@ class SoftModularNet(nn.Module):
         for layer in range(self.num_layers):
             if layer > 0:
                 condition = self.routing_conditions[layer - 1](th.cat(flat_probs, dim=-1))
-                routing_input = F.relu(condition * hidden)
+                routing_input = F.relu(condition * hidden, inplace=True)
             logits = self.routing_heads[layer](routing_input)
             if layer < self.num_layers - 1:
                 prob = th.softmax(logits.view(-1, m, m), dim=-1)
@@ -178,8 +178,8 @@ class SoftModularNet(nn.Module):
         """Every module (soft modularization itself): a softmax row already sums to one, nothing is renormalised."""
         sources = self._run_modules(0, None, stream.unsqueeze(1).expand(-1, self.num_modules, -1))
         for layer in range(1, self.num_layers):
-            sources = self._run_modules(layer, None, F.relu(th.bmm(probs[layer - 1], sources)))
-        return F.relu(th.bmm(final_weights.unsqueeze(1), sources).squeeze(1))
+            sources = self._run_modules(layer, None, F.relu(th.bmm(probs[layer - 1], sources), inplace=True))
+        return F.relu(th.bmm(final_weights.unsqueeze(1), sources).squeeze(1), inplace=True)
 
     @staticmethod
     def _mix(weights: th.Tensor, sources: th.Tensor, active: th.Tensor) -> th.Tensor:
@@ -283,7 +283,7 @@ class SoftModularNet(nn.Module):
             if layer == 0:
                 inputs = sources
             else:
-                inputs = F.relu(self._mix(probs[layer - 1], sources, active))
+                inputs = F.relu(self._mix(probs[layer - 1], sources, active), inplace=True)
             active = layer_mask[:, layer]
             bypass = active.sum(-1) == 0  # (B,)
             if dense:
@@ -295,7 +295,7 @@ class SoftModularNet(nn.Module):
                 sources = self._run_modules_per_sample(layer, inputs, active, bypass)
             if bool(bypass.any()):
                 active = th.where(bypass.unsqueeze(-1), th.ones_like(active), active)
-        return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1))
+        return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1), inplace=True)
 
     def _run_modules_per_sample(self, layer: int, inputs: th.Tensor, active: th.Tensor, bypass: th.Tensor) -> th.Tensor:
         """
