@@ -1,7 +1,7 @@
 """Raw env steps/s per task, and MoDeC training steps/s against SAC with an MLP actor of similar FLOPs.
 
 Usage: python benchmarks/env_throughput.py [--envs toy mt3 highway] [--train-steps 60] [--repeats 3] [--threads 1]
-    [--ims-train-freq 4]
+    [--ims-train-freq 4] [--beside "what else ran"]
 Writes docs/results/throughput.md (tables, MoDeC/SAC ratios of medians, the command and the machine).
 
 Raw env speed: the base env (no wrappers), random actions, resets included, ``--env-seconds`` per task with the
@@ -221,9 +221,10 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         f"- Machine: {cpu_model()}, nproc {os.cpu_count()}, torch threads {th.get_num_threads()}, "
         f"Python {platform.python_version()}, torch {th.__version__}, SB3 {stable_baselines3.__version__}, "
         f"sb3-modec {sb3_modec.__version__}",
-        f"- Arguments: { {key: value for key, value in vars(args).items() if key != 'load_start'} }",
+        f"- Arguments: { {key: value for key, value in vars(args).items() if key not in ('load_start', 'beside')} }",
         f"- Total run time: {total_seconds / 60:.1f} min; 1-minute load average at start / end (this run adds about 1): "
         f"{args.load_start:.2f} / {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores",
+        *([f"- Beside it: {args.beside}"] if args.beside else []),
         "",
         "## Raw env steps/s (base env, random actions, one task forced per measurement)",
         "",
@@ -305,6 +306,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-train", action="store_true", help="only measure the raw envs")
+    parser.add_argument("--beside", default="", help="what else ran on the machine meanwhile (written to the page)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     args.load_start = os.getloadavg()[0]
