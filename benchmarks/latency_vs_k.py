@@ -4,9 +4,11 @@ floor (the selected modules' matmuls alone), beside the FLOPs; and the deployed 
 Usage: python benchmarks/latency_vs_k.py [--widths 64 256 1024] [--rounds 200] [--masks-per-k 4]
 Writes docs/results/latency_vs_k.md (tables, the issue's targets met or missed, the command, what ran beside it).
 
-Every timed call is one batch-1 pass; the K's, the masks and the three columns are interleaved in every round (one
-call of each, in a shuffled K order), so a change of the machine's load spreads over all of them; each cell is the
-median over rounds x masks calls.
+Every timed call is one batch-1 pass. In every round each column runs all its (K, mask) calls one after the other,
+in a shuffled K order, as a control loop runs its policy step after step; the columns take turns round by round, so
+a change of the machine's load spreads over all of them. (Interleaving every call with the other columns' made each
+one cache-cold: after the eager torch pass, about 1 ms of Python and torch dispatch, the runtime's calls took 1.5-3x
+as long as in a loop of their own.) Each cell is the median over rounds x masks calls.
 """
 
 from __future__ import annotations
@@ -103,28 +105,25 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
         torch_masks = {k: [th.as_tensor(mask, dtype=th.float32) for mask in masks[k]] for k in masks}
         floor_weights = {k: [[modules[i] for i in np.flatnonzero(mask)] for mask in masks[k]] for k in masks}
         with th.inference_mode():
+            calls = {
+                "runtime": lambda k, index: runtime.run_actor(observation, task, masks[k][index]),
+                "eager": lambda k, index: actor(obs, deterministic=True, mask=torch_masks[k][index]),
+                "floor": lambda k, index: floor_call(x, floor_weights[k][index]),
+                "deployed": lambda k, index: runtime.act(observation, task, k),  # pi_ms + the actor on its mask
+            }
+            if prepacked is not None:
+                calls["prepacked"] = lambda k, index: prepacked.run_actor(observation, task, masks[k][index])
             for round_index in range(rounds + 5):  # 5 warm-up rounds
                 warm = round_index < 5
-                for k in rng.permutation(list(masks)):
-                    k = int(k)
-                    for index, mask in enumerate(masks[k]):
-                        calls = (
-                            ("runtime", lambda mask=mask: runtime.run_actor(observation, task, mask)),
-                            ("eager", lambda mask=torch_masks[k][index]: actor(obs, deterministic=True, mask=mask)),
-                            ("floor", lambda weights=floor_weights[k][index]: floor_call(x, weights)),
-                        )
-                        if prepacked is not None:
-                            calls += (("prepacked", lambda mask=mask: prepacked.run_actor(observation, task, mask)),)
-                        for column, call in calls:
+                order = [int(k) for k in rng.permutation(list(masks))]
+                for column, call in calls.items():  # one column at a time (see the module docstring)
+                    for k in order:
+                        for index in range(1 if column == "deployed" else len(masks[k])):
                             start = time.perf_counter()
-                            call()
+                            call(k, index)
                             elapsed = time.perf_counter() - start
                             if not warm:
                                 timings[column][k].append(elapsed)
-                    start = time.perf_counter()
-                    runtime.act(observation, task, k)  # pi_ms + the actor on its mask
-                    if not warm:
-                        timings["deployed"][k].append(time.perf_counter() - start)
                 start = time.perf_counter()
                 runtime.full_action(observation, task)
                 if not warm:
@@ -263,10 +262,11 @@ def main() -> None:
         "- **eager torch**: `MoDeCActor(obs, deterministic=True, mask=mask)` (the training / `predict` path);",
         "- **floor**: the selected modules' matmuls alone, one numpy `x @ W` per module on the same weights, batch 1;",
         "- **deployed pass with pi_ms**: `ModularRuntime.act`: pi_ms's scores (its own session), the top-K in numpy, "
-        "then the actor on that mask (the whole step a board runs).",
+        "then the actor on that mask (the whole step a board runs; pi_ms untrained, its mask on one env state).",
         "",
         f"{args.masks_per_k} random masks per K; each cell is the median of {args.rounds} rounds x {args.masks_per_k} "
-        "masks, the K's and the columns interleaved in every round.",
+        "masks; in every round each column runs all its calls in a row (in a shuffled K order), as a control loop "
+        "runs its policy, and the columns take turns.",
         "",
         "Targets (for the deployment runtime): latency(K = N/4) <= 1.3 x (FLOPs ratio) x latency(K = N) at widths 256 "
         "and 1024; the median monotone in K (each K's at most 1.05 x the next K's); latency(K = N) <= 1.5 x the floor at "

@@ -104,21 +104,39 @@ class RuntimePass(PolicyPass):
     """
 
     def __init__(self, policy: MoDeCPolicy, obs: dict[str, th.Tensor], runtime, prepare: bool = False) -> None:
-        super().__init__(policy, obs)
-        self.runtime = runtime
-        self.k = self.cost.k
-        self.selector = policy.selector
-        if self.selector == "random":  # one of the K's pool of random masks (see random_pool)
-            pool = random_pool(runtime, self.k)
-            self.mask = th.as_tensor(pool[int(_RANDOM_DRAWS.integers(len(pool)))], dtype=th.float32)
-            self.cost = policy.pass_cost(self.mask)
-        self._mask = self.mask.cpu().numpy() > 0.5
+        # Not PolicyPass.__init__: its mask comes from the eager torch selector, a millisecond of torch dispatch run
+        # right before the timed call, which a board running this runtime never runs (and which left every timed call
+        # cache-cold). pi_ms's mask comes from the runtime's own selector instead (the same top-K, tested).
+        self.policy, self.obs, self.runtime, self.selector = policy, obs, runtime, policy.selector
         self._observation = obs["observation"].cpu().numpy().astype(np.float32).reshape(1, -1)
         self._task = obs["task"].cpu().numpy().astype(np.float32).reshape(1, -1)
+        self._env_action: Optional[np.ndarray] = None
+        k = int(policy.budget_k(obs["budget"])[0])
+        if self.selector == "ms":
+            mask = runtime.select(self._observation, self._task, k)
+        elif self.selector == "random":  # one of the K's pool of random masks (see random_pool)
+            pool = random_pool(runtime, k)
+            mask = pool[int(_RANDOM_DRAWS.integers(len(pool)))]
+        elif self.selector == "full":
+            mask = np.ones(policy.total_modules, dtype=bool)
+        else:  # "fixed", "ims": the policy's own choice (pi_ims runs eagerly in the timed pass as well)
+            with th.no_grad():
+                mask = policy.select_mask(obs, deterministic=True).cpu().numpy() > 0.5
+        self._mask = mask
+        self.mask = th.as_tensor(mask, dtype=th.float32)
+        self.cost = policy.pass_cost(self.mask)
+        self.k = self.cost.k
         if prepare:
             runtime.prepare([self._mask], skip_missing=True)
 
-    def __call__(self) -> th.Tensor:
+    @property
+    def action(self) -> Optional[th.Tensor]:  # type: ignore[override]
+        """The last call's action in the policy's [-1, 1] scale, as the eager pass's (converted outside the timing)."""
+        if self._env_action is None:
+            return None
+        return th.as_tensor(self.policy.scale_action(self._env_action.reshape(1, -1)))
+
+    def __call__(self) -> np.ndarray:
         runtime = self.runtime
         if self.selector == "ms":
             action = runtime.act(self._observation, self._task, self.k)
@@ -130,5 +148,5 @@ class RuntimePass(PolicyPass):
             action = runtime.run_actor(self._observation, self._task, mask.cpu().numpy() > 0.5)
         else:
             action = runtime.run_actor(self._observation, self._task, self._mask)
-        self.action = th.as_tensor(self.policy.scale_action(action.reshape(1, -1)))
-        return self.action
+        self._env_action = action
+        return action
