@@ -31,11 +31,12 @@ from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
     EVAL_SAMPLES_PER_K,
     METHOD_SUFFIXES,
+    EvaluationMethod,
     Method,
     calibrate_method,
     modec_methods,
 )
-from sb3_modec.evaluation.models import load_model
+from sb3_modec.evaluation.models import load_methods, load_model
 from sb3_modec.evaluation.report import markdown_table, write_report
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES
 from sb3_modec.modec import MoDeC
@@ -44,16 +45,22 @@ TOY_ENV = "sb3_modec/ToyReach-v0"
 DEFAULT_DEVICES = "orin,xavier_nx,nano,host:onnx"
 
 
-def parse_models(specs: Sequence[str]) -> dict[str, MoDeC]:
-    """``PATH`` or ``NAME=PATH`` -> {name: model}; a lone unnamed model is called MoDeC, others by their file name."""
-    models: dict[str, MoDeC] = {}
+def parse_models(specs: Sequence[str], selectors: Sequence[str] = tuple(METHOD_SUFFIXES)) -> list[EvaluationMethod]:
+    """
+    ``PATH`` or ``NAME=PATH`` -> the methods of each model (:func:`~sb3_modec.evaluation.models.load_methods`: a
+    MoDeC or baseline zip, or a directory of per-condition models); a lone unnamed model is called MoDeC, others by
+    their file name.
+    """
+    names: set[str] = set()
+    methods: list[EvaluationMethod] = []
     for spec in specs:
         name, _, path = spec.rpartition("=")
         name = name or ("MoDeC" if len(specs) == 1 else Path(path).stem)
-        if name in models:
+        if name in names:
             raise ValueError(f"two models are called {name!r}: name them with --model NAME=PATH")
-        models[name] = load_model(path)
-    return models
+        names.add(name)
+        methods += load_methods(name, path, selectors)
+    return methods
 
 
 def parse_numbers(text: str, what: str) -> list[float]:
@@ -143,9 +150,7 @@ def evaluate(args: argparse.Namespace) -> None:
     devices = parse_devices(args.devices, args.seed)
     budgets = parse_budgets(args.budgets)
     selectors = parse_selectors(args.methods)
-    methods: list[Method] = []
-    for name, model in parse_models(args.model).items():
-        methods += modec_methods(model.policy, name, selectors)
+    methods = parse_models(args.model, selectors)
     results = evaluate_constrained(
         methods,
         devices,
@@ -162,6 +167,7 @@ def evaluate(args: argparse.Namespace) -> None:
         num_states=args.num_states,
         online_adapter=args.online_adapter,
         moving_budgets=[spec.strip() for spec in (args.moving_budgets or "").split(";") if spec.strip()],
+        reference=args.reference,
     )
     paths = write_report(results, args.output, command=args.command_line)
     print(markdown_table(results))
@@ -172,7 +178,7 @@ def calibrate(args: argparse.Namespace) -> None:
     """Fit the device adapter of a model's pass on one device and save it (and the raw samples)."""
     th.set_num_threads(args.threads)
     device = parse_devices(args.device, args.seed)[0]
-    model = load_model(args.model)
+    model = load_model(args.model, algorithms=["modec"])
     method = Method(args.selector, model.policy, args.selector)
     env = make_modec_env(args.env, num_modules=model.policy.total_modules)
     calibration = calibrate_method(
@@ -190,7 +196,7 @@ def export(args: argparse.Namespace) -> None:
     """Write the deployment runtime's folder and check its actions against ``predict`` on random observations."""
     from sb3_modec.runtime.export import export_runtime  # torch + onnx: only for this command
 
-    model = load_model(args.model)
+    model = load_model(args.model, algorithms=["modec"])
     states = None
     if args.env is not None:
         states = env_states(args.env, model.policy.total_modules, args.states, args.seed)
@@ -261,7 +267,13 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     demo_parser.set_defaults(func=demo)
 
     evaluate_parser = commands.add_parser("evaluate", help="constrained evaluation: tables, CSV / JSON, plots")
-    evaluate_parser.add_argument("--model", action="append", required=True, help="PATH or NAME=PATH (repeat for more)")
+    evaluate_parser.add_argument(
+        "--model",
+        action="append",
+        required=True,
+        help="PATH or NAME=PATH (repeat for more): a MoDeC, DS-Net or RL-AA zip, or a D2NN / DRNet zip or directory "
+        "of zips (one per target_budget)",
+    )
     evaluate_parser.add_argument("--devices", default=DEFAULT_DEVICES, help="comma-separated (default: %(default)s)")
     evaluate_parser.add_argument(
         "--budgets",
@@ -269,7 +281,12 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
         "default: derived from each device's calibration",
     )
     evaluate_parser.add_argument("--num-budgets", type=int, default=DEFAULT_NUM_BUDGETS, help="derived budgets")
-    evaluate_parser.add_argument("--methods", default=",".join(METHOD_SUFFIXES), help="selectors (default: %(default)s)")
+    evaluate_parser.add_argument(
+        "--methods", default=",".join(METHOD_SUFFIXES), help="selectors of the MoDeC models (default: %(default)s)"
+    )
+    evaluate_parser.add_argument(
+        "--reference", help="method whose calibration derives the budgets (default: the first adaptive method)"
+    )
     evaluate_parser.add_argument("--episodes", type=int, default=30, help="episodes per (device, budget, method)")
     evaluate_parser.add_argument(
         "--on-infeasible",

@@ -309,7 +309,7 @@ def test_cli_evaluate_and_calibrate(model, tmp_path, capsys):
     "arguments, message",
     [
         (["--model", "missing.zip"], "model file not found: missing.zip"),
-        (["--model", "{bad}"], "could not load a MoDeC model"),
+        (["--model", "{bad}"], "is not a saved SB3 model"),
         (["--model", "{model}", "--devices", "jetson"], "unknown device 'jetson'"),
         (["--model", "{model}", "--devices", ""], "no devices given"),
         (["--model", "{model}", "--budgets", "orin="], "empty list of budgets for orin"),

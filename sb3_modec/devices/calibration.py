@@ -60,6 +60,7 @@ def collect_latency_samples(
     ks: Sequence[int],
     samples_per_k: int = DEFAULT_SAMPLES_PER_K,
     warmup: int = DEFAULT_WARMUP,
+    label_by_budget: bool = False,
 ) -> list[tuple[int, float]]:
     """
     Measure (or model, or replay) the latency of passes with each number of modules K, over several inputs.
@@ -78,6 +79,9 @@ def collect_latency_samples(
     :param ks: the numbers of modules to calibrate
     :param samples_per_k: samples kept per K
     :param warmup: discarded steps per K before sampling
+    :param label_by_budget: ``ks`` are module budgets given to a method that may run a cheaper pass (a baseline's
+        configuration whose ``PassCost.k`` is the smallest K covering it): label each sample by the budget it
+        was given instead of checking that the pass's ``k`` equals it
     :return: (K, latency_ms) pairs, in the order they were taken
     """
     factories = [pass_factory] if callable(pass_factory) else list(pass_factory)
@@ -95,7 +99,7 @@ def collect_latency_samples(
 
     def build(k: int, index: int) -> tuple[PassCost, Callable[[], object]]:
         cost, run_pass = used[index % len(used)](k)
-        if cost.k != k:
+        if cost.k != k and not label_by_budget:
             raise ValueError(f"pass_factory({k}) returned a PassCost with k={cost.k}")
         return cost, run_pass
 

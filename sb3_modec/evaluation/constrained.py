@@ -1,7 +1,9 @@
 """
 Constrained evaluation: episodes under a time budget on a device, the protocol of the paper's Tables 1-3.
 
-For each device, each time budget c (ms) and each method (a policy and a selector):
+For each device, each time budget c (ms) and each method (a MoDeC policy and a selector, or a baseline: see
+:mod:`sb3_modec.evaluation.baseline_methods` for how the one-model baselines are calibrated like MoDeC and how a
+per-condition baseline's model is chosen per cell):
 
 1. **Calibration** (Algorithm 2): the device adapter pi_da of the method is fitted on (K, latency) samples of the
    method's own inference pass on that device, over the masks its selector picks on many env states, on a high
@@ -30,8 +32,9 @@ error; with ``on_infeasible="min_k"`` the method runs K = 1 and every step count
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
 import numpy as np
@@ -44,18 +47,11 @@ from sb3_modec.common.wrappers import MAX_TIME_BUDGET_MS, BudgetWrapper, make_mo
 from sb3_modec.devices import Device, load_device
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
+from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
-from sb3_modec.evaluation.methods import (
-    EVAL_PENALTY,
-    EVAL_SAMPLES_PER_K,
-    Method,
-    calibrate_method,
-    make_pass,
-    using_method,
-)
+from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, EvaluationMethod, calibrate_method
 from sb3_modec.evaluation.results import Budget, Calibration, CellResult, ConstrainedResults
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
-from sb3_modec.modec.policies import MoDeCPolicy
 
 ON_INFEASIBLE_CELLS = ("skip", "min_k")
 DEFAULT_NUM_BUDGETS = 5
@@ -91,7 +87,7 @@ def check_budgets(budgets: Sequence[float], device: str) -> list[float]:
     return [float(budget) for budget in budgets]
 
 
-def env_action(policy: MoDeCPolicy, action: th.Tensor) -> np.ndarray:
+def env_action(policy: Any, action: th.Tensor) -> np.ndarray:
     """The env action of a batch-1 actor output, post-processed as ``policy.predict`` does."""
     actions = action.cpu().numpy().reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
     if policy.squash_output:
@@ -101,7 +97,7 @@ def env_action(policy: MoDeCPolicy, action: th.Tensor) -> np.ndarray:
 
 
 def run_cell(
-    method: Method,
+    method: EvaluationMethod,
     device: Device,
     env: BudgetWrapper,
     budget_ms: Budget,
@@ -127,12 +123,12 @@ def run_cell(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    with using_method(method, adapter, on_infeasible="min_k"):
+    with method.using(adapter, on_infeasible="min_k"):
         return _run_episodes(method, device, env, budget_ms, n_episodes, seed, adapter, progress)
 
 
 def _run_episodes(
-    method: Method,
+    method: EvaluationMethod,
     device: Device,
     env: BudgetWrapper,
     budget_ms: Budget,
@@ -145,7 +141,7 @@ def _run_episodes(
     policy = method.policy
     online = adapter if isinstance(adapter, OnlineDeviceAdapter) else None
     infeasible_steps = 0
-    env.set_budget(module_budget=policy.total_modules, time_budget_ms=budget_ms)
+    env.set_budget(module_budget=method.total_modules, time_budget_ms=budget_ms)
     action_space = env.action_space
     assert isinstance(action_space, spaces.Box)
     zero_action = np.clip(np.zeros(action_space.shape, dtype=action_space.dtype), action_space.low, action_space.high)
@@ -157,13 +153,13 @@ def _run_episodes(
         while not done:
             step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
             infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
-            obs_tensor, _ = policy.obs_to_tensor(obs)
-            step = make_pass(policy, obs_tensor, device)  # type: ignore[arg-type]
+            step = method.step_pass(obs, device)
             latency = device.latency_ms(step.cost, step)
             if step.action is None:
                 raise RuntimeError(f"device {device.label} did not run the pass")
             if online is not None:
-                online.observe(step.cost.k, latency)  # the deployed step's own latency refits pi_da
+                # the deployed step's own latency refits pi_da, at the K it was given (a baseline's pass may cost less)
+                online.observe(getattr(step, "k", step.cost.k), latency)
             violated = infeasible or latency > step_budget
             infeasible_steps += int(infeasible)
             action = previous if violated else env_action(policy, step.action)
@@ -204,17 +200,19 @@ class DevicePlan:
     :param calibrations: Method name -> calibration, for the adaptive methods
     :param budgets: Time budgets in ms, then the moving budgets
     :param derived: Whether the budgets were derived from the calibration
+    :param conditions: Method name -> one calibration per model, for the per-condition methods
     """
 
     device: Device
     calibrations: dict[str, Calibration]
     budgets: list[Budget]
     derived: bool
+    conditions: dict[str, list[Calibration]] = field(default_factory=dict)
 
 
 def plan_device(
     device: Device,
-    methods: Sequence[Method],
+    methods: Sequence[EvaluationMethod],
     envs: Mapping[str, BudgetWrapper],
     budgets: Optional[Sequence[float]],
     num_budgets: int,
@@ -222,6 +220,8 @@ def plan_device(
     on_infeasible: str,
     states: Optional[Mapping[str, Sequence[dict[str, np.ndarray]]]] = None,
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
+    reference: Optional[str] = None,
+    num_states: int = DEFAULT_NUM_STATES,
 ) -> DevicePlan:
     """
     Calibrate the adaptive methods on a device, then fix and check its budgets (see :func:`evaluate_constrained`).
@@ -237,6 +237,8 @@ def plan_device(
     :param moving_budgets: Moving budgets (or their specifications, see
         :func:`~sb3_modec.common.budgets.parse_moving_budget`: ``"walk"`` spans the device's lowest to highest budget)
         added after the fixed budgets
+    :param reference: The adaptive method whose calibration derives the budgets (``None``: the first adaptive one)
+    :param num_states: Distinct env states each per-condition model is timed on (its own rollouts)
     """
     calibrations = {
         method.name: calibrate_method(
@@ -245,16 +247,25 @@ def plan_device(
         for method in methods
         if method.adaptive
     }
+    conditions = {
+        method.name: calibrate_conditions(method, device, envs[method.name], num_states=num_states, **calibration_kwargs)
+        for method in methods
+        if isinstance(method, PerConditionMethod)
+    }
     derived = budgets is None
     if budgets is None:
         if not calibrations:
             raise ValueError(f"no time budgets for device {device.label}: give them, or include an adaptive method")
-        budgets = derive_budgets(next(iter(calibrations.values())).adapter, num_budgets)
+        if reference is not None and reference not in calibrations:
+            raise ValueError(f"reference method {reference!r} is not an adaptive method of {sorted(calibrations)}")
+        adapter = calibrations[reference or next(iter(calibrations))].adapter
+        assert adapter is not None
+        budgets = derive_budgets(adapter, num_budgets)
     checked = check_budgets(budgets, device.label)
-    adapters = [calibration.adapter for calibration in calibrations.values()]
+    minima = [c.min_budget_ms for c in calibrations.values()] + [c.min_budget_ms for cs in conditions.values() for c in cs]
     for budget in checked:
-        if on_infeasible == "skip" and adapters and all(adapter.below_minimum(budget) for adapter in adapters):
-            minimum = min(float(adapter.min_budget_ms) for adapter in adapters)  # type: ignore[arg-type]
+        if on_infeasible == "skip" and minima and all(np.float32(budget) < np.float32(minimum) for minimum in minima):
+            minimum = min(minima)
             raise ValueError(
                 f"time budget {budget} ms on {device.label}: no K can meet it, K=1 needs at least {minimum:.4g} ms "
                 "(calibrated, with the safety margin); give a larger budget, or on_infeasible='min_k'"
@@ -265,11 +276,11 @@ def plan_device(
     ]
     for budget in moving:
         check_budgets(budget.bounds, device.label)
-    return DevicePlan(device, calibrations, [*checked, *moving], derived)
+    return DevicePlan(device, calibrations, [*checked, *moving], derived, conditions)
 
 
 def evaluate_constrained(
-    methods: Sequence[Method],
+    methods: Sequence[EvaluationMethod],
     devices: Sequence[Union[str, Device]],
     env_id: str,
     budgets: Union[Sequence[float], Mapping[str, Sequence[float]], None] = None,
@@ -285,6 +296,7 @@ def evaluate_constrained(
     num_states: int = DEFAULT_NUM_STATES,
     online_adapter: Union[bool, Mapping[str, Any]] = False,
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
+    reference: Optional[str] = None,
 ) -> ConstrainedResults:
     """
     Constrained evaluation of several methods on several devices (see the module docstring for the protocol).
@@ -316,6 +328,8 @@ def evaluate_constrained(
     :param moving_budgets: Rows with budgets that move within an episode, after each device's fixed budgets:
         :class:`~sb3_modec.common.budgets.MovingBudget` objects or specifications (``"walk"``: a walk over the
         device's budget range, ``"walk:2-4"``, ``"schedule:0=2,50=4@100"``)
+    :param reference: Name of the adaptive method whose calibration derives a device's budgets (default: the
+        first adaptive method)
     """
     names = [method.name for method in methods]
     if len(names) == 0 or len(set(names)) != len(names):
@@ -333,8 +347,8 @@ def evaluate_constrained(
             raise ValueError(f"budgets given for devices {unknown} that are not evaluated ({[d.name for d in loaded]})")
     envs = {}
     for method in methods:
-        envs[method.name] = make_modec_env(env_id, num_modules=method.policy.total_modules, **(env_kwargs or {}))
-        if envs[method.name].observation_space != method.policy.observation_space:
+        envs[method.name] = make_modec_env(env_id, num_modules=method.total_modules, **(env_kwargs or {}))
+        if envs[method.name].observation_space != method.observation_space:
             raise ValueError(f"method {method.name!r}: the policy's observation space does not match the env {env_id!r}")
     online_kwargs = (dict(online_adapter) if isinstance(online_adapter, Mapping) else {}) if online_adapter else None
     if online_kwargs is not None:
@@ -343,7 +357,7 @@ def evaluate_constrained(
     states = {}
     for method in methods:
         if method.adaptive:
-            with using_method(method):
+            with method.using():
                 states[method.name] = rollout_states(method.policy, envs[method.name], num_states, seed)
     plans = [
         plan_device(
@@ -356,6 +370,8 @@ def evaluate_constrained(
             on_infeasible,
             states,
             moving_budgets,
+            reference,
+            num_states,
         )
         for device in loaded
     ]
@@ -364,7 +380,11 @@ def evaluate_constrained(
         devices={plan.device.label: plan.device.description for plan in plans},
         budgets={plan.device.label: plan.budgets for plan in plans},
         derived_budgets={plan.device.label: plan.derived for plan in plans},
-        calibrations=[calibration for plan in plans for calibration in plan.calibrations.values()],
+        calibrations=[
+            calibration
+            for plan in plans
+            for calibration in [*plan.calibrations.values(), *(c for cs in plan.conditions.values() for c in cs)]
+        ],
         settings=dict(
             env_id=env_id,
             episodes=n_episodes,
@@ -389,7 +409,7 @@ def evaluate_constrained(
 
 
 def evaluate_cell(
-    method: Method,
+    method: EvaluationMethod,
     plan: DevicePlan,
     env: BudgetWrapper,
     budget_ms: Budget,
@@ -402,7 +422,17 @@ def evaluate_cell(
     """
     One cell of :func:`evaluate_constrained`: the method with its calibrated adapter (a fresh online adapter from
     it with ``online_kwargs``), or an infeasible cell (a moving budget only when all of its range is infeasible).
+    A per-condition method runs the model :func:`~sb3_modec.evaluation.baseline_methods.choose_model` picks for
+    the cell, or gives a ``no model`` cell.
     """
+    if isinstance(method, PerConditionMethod):
+        target = choose_model(plan.conditions[method.name], budget_ms)
+        if target is None:
+            progress.update(n_episodes)
+            return CellResult(plan.device.label, budget_ms, method.name, None, feasible=False, note="no model")
+        with method.condition(target):
+            cell = run_cell(method, plan.device, env, budget_ms, n_episodes, seed, None, progress)
+        return dataclasses.replace(cell, model=f"target_budget={target}")
     calibration = plan.calibrations.get(method.name)
     adapter = None if calibration is None else calibration.adapter
     highest = budget_ms.bounds[1] if isinstance(budget_ms, MovingBudget) else budget_ms

@@ -1,9 +1,12 @@
 """Methods of a constrained evaluation and their few-shot calibration on a device.
 
-A method is a MoDeC policy run with one selector. Its inference pass (:class:`PolicyPass`: the selector, then the
-masked actor, on a batch-1 observation; :class:`~sb3_modec.evaluation.runtime_pass.RuntimePass` on the deployment
-runtime for ``host:onnx``, see :func:`make_pass`) is what a device times or models; the method's device adapter pi_da is
-fitted on (K, latency) samples of that pass over many env states (:func:`calibrate_method`).
+A method is a MoDeC policy run with one selector (:class:`Method`), or a baseline
+(:mod:`sb3_modec.evaluation.baseline_methods`: one model, or one model per condition). Every method gives the
+evaluation the same interface (:class:`EvaluationMethod`). A MoDeC method's inference pass (:class:`PolicyPass`:
+the selector, then the masked actor, on a batch-1 observation;
+:class:`~sb3_modec.evaluation.runtime_pass.RuntimePass` on the deployment runtime for ``host:onnx``, see
+:func:`make_pass`) is what a device times or models; the method's device adapter pi_da is fitted on (K, latency)
+samples of that pass over many env states (:func:`calibrate_method`).
 """
 
 from __future__ import annotations
@@ -11,10 +14,11 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, ClassVar, Optional, Protocol
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 
 from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
@@ -37,6 +41,39 @@ EVAL_SAMPLES_PER_K = 32
 EVAL_PENALTY = -3.0
 
 
+class EvaluationMethod(Protocol):
+    """
+    What the evaluation needs of a method (a MoDeC :class:`Method`, or a baseline's, see
+    :mod:`sb3_modec.evaluation.baseline_methods`).
+
+    ``policy`` acts in the calibration rollouts and post-processes actions; ``step_pass`` builds one step's timed
+    pass from a Dict observation; ``using`` sets the device adapter (time budget -> module budget K) for a cell;
+    ``pass_factory`` gives the calibration's passes at each K; ``label_by_budget``: the calibration labels a sample
+    by the K the method was given (a baseline may run a cheaper configuration) instead of its pass's own K.
+    """
+
+    name: str
+    label_by_budget: ClassVar[bool]
+
+    @property
+    def policy(self) -> Any: ...
+
+    @property
+    def adaptive(self) -> bool: ...
+
+    @property
+    def total_modules(self) -> int: ...
+
+    @property
+    def observation_space(self) -> spaces.Space: ...
+
+    def using(self, adapter: Optional[DeviceAdapter] = None, on_infeasible: str = "raise") -> Any: ...
+
+    def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> Any: ...
+
+    def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory: ...
+
+
 @dataclass(frozen=True)
 class Method:
     """
@@ -55,10 +92,36 @@ class Method:
         if self.selector not in METHOD_SUFFIXES:
             raise ValueError(f"method {self.name!r}: unknown selector {self.selector!r}, choose from {list(METHOD_SUFFIXES)}")
 
+    #: MoDeC's passes run exactly the K they are given
+    label_by_budget: ClassVar[bool] = False
+
     @property
     def adaptive(self) -> bool:
         """Whether the method picks K from the time budget with a device adapter (every method but the full net)."""
         return self.selector != "full"
+
+    @property
+    def total_modules(self) -> int:
+        """N: the largest module budget K."""
+        return self.policy.total_modules
+
+    @property
+    def observation_space(self) -> spaces.Space:
+        """The policy's observation space (the evaluation env must match it)."""
+        return self.policy.observation_space
+
+    def using(self, adapter: Optional[DeviceAdapter] = None, on_infeasible: str = "raise") -> Any:
+        """:func:`using_method` on this method."""
+        return using_method(self, adapter, on_infeasible)
+
+    def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> PolicyPass:
+        """One evaluation step's pass on a Dict observation (:func:`make_pass`)."""
+        obs_tensor, _ = self.policy.obs_to_tensor(obs)
+        return make_pass(self.policy, obs_tensor, device)  # type: ignore[arg-type]
+
+    def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
+        """The calibration's passes on ``observation`` (:func:`pass_factory`)."""
+        return pass_factory(self.policy, observation, device)
 
 
 def modec_methods(policy: MoDeCPolicy, name: str = "MoDeC", selectors: Sequence[str] = tuple(METHOD_SUFFIXES)) -> list[Method]:
@@ -155,7 +218,7 @@ def using_method(method: Method, adapter: Optional[DeviceAdapter] = None, on_inf
 
 
 def calibrate_method(
-    method: Method,
+    method: EvaluationMethod,
     device: Device,
     env: BudgetWrapper,
     samples_per_k: int = EVAL_SAMPLES_PER_K,
@@ -179,7 +242,8 @@ def calibrate_method(
        measured on the device (the ``quantile`` of the pooled latency / median ratios, upper-bounded at 90%
        confidence), then L_DA (eq. 13) on those targets. The safety margin is that spread minus 1.
 
-    :param method: An adaptive method
+    :param method: An adaptive method (MoDeC's, or a one-model baseline's: its samples are labelled by the module
+        budget K it was given, see :attr:`EvaluationMethod.label_by_budget`)
     :param device: The device
     :param env: Env with MoDeC's Dict observation
     :param samples_per_k: Latency samples per K
@@ -190,13 +254,15 @@ def calibrate_method(
     :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``)
     :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
     """
-    with using_method(method):
+    with method.using():
         if states is None:
             states = rollout_states(method.policy, env, num_states, seed)
-        factories = [pass_factory(method.policy, state, device=device) for state in states]
-        samples = collect_latency_samples(device, factories, range(1, method.policy.total_modules + 1), samples_per_k)
+        factories = [method.pass_factory(state, device) for state in states]
+        samples = collect_latency_samples(
+            device, factories, range(1, method.total_modules + 1), samples_per_k, label_by_budget=method.label_by_budget
+        )
     adapter, targets = fit_percentile_adapter(
-        samples, method.policy.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label
+        samples, method.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label
     )
     return Calibration(
         device=device.label,

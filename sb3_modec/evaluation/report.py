@@ -23,6 +23,8 @@ CSV_FIELDS = (
     "method",
     "feasible",
     "online_adapter",
+    "model",
+    "note",
     "episodes",
     "success_rate",
     "success_ci95",
@@ -67,7 +69,8 @@ def _rows(results: ConstrainedResults, columns: Sequence[tuple[str, object]]) ->
             texts = [device if row == 0 else "", format_budget(budget)]
             for method in results.methods:
                 cell = results.cell(device, budget, method)
-                texts += [MISSING if cell.episodes is None else fn(cell) for _, fn in columns]  # type: ignore[operator]
+                missing = cell.note or MISSING
+                texts += [missing if cell.episodes is None else fn(cell) for _, fn in columns]  # type: ignore[operator]
             lines.append("| " + " | ".join(texts) + " |")
     return lines
 
@@ -76,7 +79,8 @@ def markdown_table(results: ConstrainedResults) -> str:
     """
     The paper's table layout: rows device x constraint, per method success rate ± 95% CI, FLOPs, violation rate.
 
-    A ``-`` cell is a budget the method cannot meet (below what K = 1 needs on that device).
+    A ``-`` cell is a budget the method cannot meet (below what K = 1 needs on that device); a ``no model`` cell
+    is a budget no model of a per-condition method fits.
 
     :param results: The evaluation's results
     """
@@ -97,14 +101,15 @@ def details_table(results: ConstrainedResults) -> str:
     columns = [
         ("Return", lambda cell: f"{cell.episodes.mean_return:.1f}"),
         ("Latency", lambda cell: f"{cell.mean_latency_ms:.3g} ms"),
-        ("K", lambda cell: f"{cell.mean_k:.1f}"),
+        ("K", lambda cell: f"{cell.mean_k:.1f}" + (f" ({cell.model})" if cell.model else "")),
     ]
     return "\n".join(_rows(results, columns))
 
 
 def calibration_table(results: ConstrainedResults) -> str:
     """
-    One row per (device, adaptive method): the calibrated latency range and the budget K = 1 needs.
+    One row per (device, adaptive method): the calibrated latency range and the budget K = 1 needs; one row per
+    (device, model) of a per-condition method, with the budget the model needs.
 
     :param results: The evaluation's results
     """
@@ -116,10 +121,14 @@ def calibration_table(results: ConstrainedResults) -> str:
     for calibration in results.calibrations:
         latencies = [latency for _, latency in calibration.samples]
         how = "measured" if calibration.margin_derived else "fixed"
+        method = calibration.method
+        needs = f"{calibration.min_budget_ms:.4g}"
+        if calibration.target_budget is not None:
+            method, needs = f"{method} (target_budget={calibration.target_budget})", f"{needs} (the model's pass)"
         lines.append(
-            f"| {calibration.device} | {calibration.method} | {len(latencies)} ({calibration.num_states}) "
+            f"| {calibration.device} | {method} | {len(latencies)} ({calibration.num_states}) "
             f"| {min(latencies):.4g} - {max(latencies):.4g} | {100 * calibration.safety_margin:.1f}% ({how}) "
-            f"| {calibration.adapter.min_budget_ms:.4g} |"
+            f"| {needs} |"
         )
     return "\n".join(lines)
 
@@ -243,7 +252,8 @@ def plot_latency_vs_k(results: ConstrainedResults, path: Union[str, Path]) -> No
             samples = np.array(calibration.samples)
             ks = np.unique(samples[:, 0])
             medians = [np.median(samples[samples[:, 0] == k, 1]) for k in ks]
-            (line,) = axis.plot(ks, medians, marker="o", label=f"{calibration.method} (median)")
+            label = calibration.method + ("" if calibration.target_budget is None else f" t={calibration.target_budget}")
+            (line,) = axis.plot(ks, medians, marker="o", label=f"{label} (median)")
             axis.scatter(samples[:, 0], samples[:, 1], s=6, alpha=0.3, color=line.get_color())
         axis.set_title(device)
         axis.set_xlabel("active modules K")

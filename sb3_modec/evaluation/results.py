@@ -22,38 +22,59 @@ def budget_to_json(budget: Budget) -> Union[float, str]:
 @dataclass(frozen=True)
 class Calibration:
     """
-    Few-shot calibration of one method on one device.
+    Few-shot calibration of one method on one device: an adaptive method's device adapter, or the latency target of
+    one model of a per-condition method (:mod:`sb3_modec.evaluation.baseline_methods`: ``adapter`` is ``None``).
 
     :param device: Device label (says "simulated" for simulated devices)
     :param method: Method name
     :param samples: Raw (K, latency_ms) samples
-    :param adapter: The device adapter fitted on them (with the safety margin)
+    :param adapter: The device adapter fitted on them (with the safety margin); ``None`` for a per-condition model
     :param safety_margin: The safety margin of the fit (the spread factor minus 1)
     :param margin_derived: Whether the margin was measured from the samples' spread (or given as a constant)
     :param num_states: Number of distinct env states the passes ran on
     :param quantile: The latency percentile the adapter targets
+    :param target_budget: A per-condition model's condition K_target (``None`` for an adaptive method)
+    :param latency_target_ms: A per-condition model's calibrated latency: the same high-percentile target the
+        adapters fit (the budget the model needs on the device)
     """
 
     device: str
     method: str
     samples: list[tuple[int, float]]
-    adapter: DeviceAdapter
+    adapter: Optional[DeviceAdapter]
     safety_margin: float = 0.0
     margin_derived: bool = False
     num_states: int = 1
     quantile: Optional[float] = None
+    target_budget: Optional[int] = None
+    latency_target_ms: Optional[float] = None
+
+    @property
+    def min_budget_ms(self) -> float:
+        """The least budget the calibrated method (or model) meets: what K = 1 needs, or the model's target."""
+        if self.adapter is None:
+            assert self.latency_target_ms is not None
+            return self.latency_target_ms
+        assert self.adapter.min_budget_ms is not None
+        return float(self.adapter.min_budget_ms)
 
     def to_dict(self) -> dict[str, Any]:
-        low, high = self.adapter.latency_range_ms or (None, None)
+        if self.adapter is None:
+            latencies = [latency for _, latency in self.samples]
+            low, high = min(latencies), max(latencies)
+        else:
+            low, high = self.adapter.latency_range_ms or (None, None)
         return {
             "device": self.device,
             "method": self.method,
-            "penalty": self.adapter.penalty,
+            "target_budget": self.target_budget,
+            "latency_target_ms": self.latency_target_ms,
+            "penalty": None if self.adapter is None else self.adapter.penalty,
             "safety_margin": self.safety_margin,
             "safety_margin_derived": self.margin_derived,
             "num_states": self.num_states,
             "quantile": self.quantile,
-            "min_budget_ms": self.adapter.min_budget_ms,
+            "min_budget_ms": self.min_budget_ms,
             "latency_range_ms": [low, high],
             "samples": [[k, latency] for k, latency in self.samples],
         }
@@ -75,6 +96,9 @@ class CellResult:
     :param mean_k: Mean number of active modules
     :param feasible: Whether K = 1 meets the budget according to the method's adapter (at some step, for a moving one)
     :param online_adapter: Whether the method's adapter refitted itself from the steps' latencies
+    :param model: The model of a per-condition method that ran the cell (``"target_budget=8"``)
+    :param note: Why a cell without episodes has none, shown in the tables (``"no model"``: no model of a
+        per-condition method fits the budget); ``None``: the budget is infeasible (``-``)
     """
 
     device: str
@@ -88,6 +112,8 @@ class CellResult:
     mean_k: float = float("nan")
     feasible: bool = True
     online_adapter: bool = False
+    model: Optional[str] = None
+    note: Optional[str] = None
 
     @property
     def violation_rate(self) -> float:
@@ -114,6 +140,8 @@ class CellResult:
             "method": self.method,
             "feasible": self.feasible,
             "online_adapter": self.online_adapter,
+            "model": self.model,
+            "note": self.note,
             "episodes": 0 if stats is None else len(stats.successes),
             "steps": self.steps,
             "violations": self.violations,
