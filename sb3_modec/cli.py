@@ -285,7 +285,9 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
         "--methods", default=",".join(METHOD_SUFFIXES), help="selectors of the MoDeC models (default: %(default)s)"
     )
     evaluate_parser.add_argument(
-        "--reference", help="method whose calibration derives the budgets (default: the first adaptive method)"
+        "--reference",
+        help="method whose calibration derives the budgets (default: the first adaptive method); 'all': the range "
+        "of every adaptive method",
     )
     evaluate_parser.add_argument("--episodes", type=int, default=30, help="episodes per (device, budget, method)")
     evaluate_parser.add_argument(

@@ -14,6 +14,7 @@ from sb3_modec.cli import main
 from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.evaluation import evaluate_constrained, run_cell
 from sb3_modec.evaluation.baseline_methods import BaselineMethod, PerConditionMethod, calibrate_conditions, choose_model
+from sb3_modec.evaluation.constrained import derive_budgets
 from sb3_modec.evaluation.methods import calibrate_method
 from sb3_modec.evaluation.models import load_methods, load_model, model_algorithm
 from sb3_modec.evaluation.report import markdown_table
@@ -129,9 +130,10 @@ def test_cli_evaluates_baselines_and_a_per_condition_directory(d2nn_dir, one_mod
     one_model_baselines["RL-AA"].save(rlaa_path)
     DRNet("MultiInputPolicy", env(), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0).save(drnet_path)
     output = tmp_path / "eval"
+    evaluate = ["evaluate", "--model", f"RL-AA={rlaa_path}", "--model", f"D2NN={d2nn_dir}", "--model", f"DRNet={drnet_path}"]
     arguments = ["--devices", "xavier_nx", "--episodes", "1", "--num-budgets", "2", "--samples-per-k", "2"]
     arguments += ["--num-states", "4", "--output", str(output), "--no-progress", "--reference", "RL-AA"]
-    main(["evaluate", "--model", f"RL-AA={rlaa_path}", "--model", f"D2NN={d2nn_dir}", "--model", f"DRNet={drnet_path}"] + arguments)
+    main(evaluate + arguments)
     printed = capsys.readouterr().out
     assert "RL-AA: FLOPs" in printed and "D2NN: Violation" in printed and "DRNet: Success rate" in printed
     data = json.loads((output / "results.json").read_text())
@@ -149,7 +151,7 @@ def test_model_algorithm_is_read_from_the_zip(one_model_baselines, d2nn_dir, tmp
 def test_bad_models_raise_value_errors(one_model_baselines, d2nn_dir, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(ValueError, match="holds no .zip models"):
+    with pytest.raises(ValueError, match=r"holds no \.zip models"):
         load_methods("D2NN", str(empty))
     foreign = tmp_path / "sac.zip"
     SAC("MlpPolicy", "Pendulum-v1", buffer_size=100).save(foreign)
@@ -195,3 +197,22 @@ def test_baseline_pass_runs_the_adapters_k(one_model_baselines):
     step()
     assert step.action is not None and step.action.shape == (1, 2)
     assert step.cost.k <= step.k
+
+
+def test_budgets_derived_over_every_adaptive_method(one_model_baselines):
+    device = FlopsDevice()
+    adapters = [
+        calibrate_method(BaselineMethod(n, m.policy), device, env(), **SMALL).adapter for n, m in one_model_baselines.items()
+    ]
+    budgets = derive_budgets(adapters, 3)
+    assert budgets[0] == pytest.approx(min(a.min_budget_ms for a in adapters), abs=1e-3)
+    assert budgets[-1] == pytest.approx(max(a.latency_range_ms[1] for a in adapters), abs=1e-3)
+    with pytest.raises(ValueError, match="is not one of the adaptive methods"):
+        evaluate_constrained(
+            [BaselineMethod("DS-Net", one_model_baselines["DS-Net"].policy)],
+            [device],
+            ENV_ID,
+            reference="MoDeC",
+            n_episodes=1,
+            **SMALL,
+        )

@@ -57,19 +57,27 @@ ON_INFEASIBLE_CELLS = ("skip", "min_k")
 DEFAULT_NUM_BUDGETS = 5
 
 
-def derive_budgets(adapter: DeviceAdapter, count: int = DEFAULT_NUM_BUDGETS) -> list[float]:
+#: ``reference`` of :func:`evaluate_constrained` that derives the budgets over every adaptive method's range
+ALL_METHODS = "all"
+
+
+def derive_budgets(adapter: Union[DeviceAdapter, Sequence[DeviceAdapter]], count: int = DEFAULT_NUM_BUDGETS) -> list[float]:
     """
     ``count`` budgets spread evenly over a device's calibrated range: from what K = 1 needs to the slowest sample.
 
-    :param adapter: The fitted adapter of the reference method on the device
+    :param adapter: The fitted adapter of the reference method on the device, or several adapters: then the range
+        runs from the least any of them needs for K = 1 to the slowest sample of any
     :param count: Number of budgets
     :return: Budgets in ms, rounded up to the microsecond (so the lowest one stays feasible)
     """
     if count < 1:
         raise ValueError(f"the number of budgets must be >= 1, got {count}")
-    assert adapter.min_budget_ms is not None and adapter.latency_range_ms is not None
-    high = max(adapter.latency_range_ms[1], adapter.min_budget_ms)
-    return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(adapter.min_budget_ms, high, count)]
+    adapters = [adapter] if isinstance(adapter, DeviceAdapter) else list(adapter)
+    for fitted in adapters:
+        assert fitted.min_budget_ms is not None and fitted.latency_range_ms is not None
+    low = min(float(fitted.min_budget_ms) for fitted in adapters)  # type: ignore[arg-type]
+    high = max(max(fitted.latency_range_ms[1], fitted.min_budget_ms) for fitted in adapters)  # type: ignore[index,type-var]
+    return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(low, high, count)]
 
 
 def check_budgets(budgets: Sequence[float], device: str) -> list[float]:
@@ -237,7 +245,8 @@ def plan_device(
     :param moving_budgets: Moving budgets (or their specifications, see
         :func:`~sb3_modec.common.budgets.parse_moving_budget`: ``"walk"`` spans the device's lowest to highest budget)
         added after the fixed budgets
-    :param reference: The adaptive method whose calibration derives the budgets (``None``: the first adaptive one)
+    :param reference: The adaptive method whose calibration derives the budgets (``None``: the first adaptive one;
+        :data:`ALL_METHODS`: the range of all of them)
     :param num_states: Distinct env states each per-condition model is timed on (its own rollouts)
     """
     calibrations = {
@@ -256,11 +265,12 @@ def plan_device(
     if budgets is None:
         if not calibrations:
             raise ValueError(f"no time budgets for device {device.label}: give them, or include an adaptive method")
-        if reference is not None and reference not in calibrations:
-            raise ValueError(f"reference method {reference!r} is not an adaptive method of {sorted(calibrations)}")
-        adapter = calibrations[reference or next(iter(calibrations))].adapter
-        assert adapter is not None
-        budgets = derive_budgets(adapter, num_budgets)
+        if reference is not None and reference != ALL_METHODS and reference not in calibrations:
+            raise ValueError(
+                f"reference method {reference!r} is not one of the adaptive methods {sorted(calibrations)} nor {ALL_METHODS!r}"
+            )
+        names = list(calibrations) if reference == ALL_METHODS else [reference or next(iter(calibrations))]
+        budgets = derive_budgets([calibrations[name].adapter for name in names], num_budgets)  # type: ignore[misc]
     checked = check_budgets(budgets, device.label)
     minima = [c.min_budget_ms for c in calibrations.values()] + [c.min_budget_ms for cs in conditions.values() for c in cs]
     for budget in checked:
@@ -329,7 +339,8 @@ def evaluate_constrained(
         :class:`~sb3_modec.common.budgets.MovingBudget` objects or specifications (``"walk"``: a walk over the
         device's budget range, ``"walk:2-4"``, ``"schedule:0=2,50=4@100"``)
     :param reference: Name of the adaptive method whose calibration derives a device's budgets (default: the
-        first adaptive method)
+        first adaptive method), or :data:`ALL_METHODS`: from the least any adaptive method needs (K = 1) to the
+        slowest calibration sample of any
     """
     names = [method.name for method in methods]
     if len(names) == 0 or len(set(names)) != len(names):
