@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any, ClassVar, Optional, Union
+from typing import ClassVar, Optional, Union
 
 import numpy as np
 import torch as th
@@ -267,7 +267,6 @@ def calibrate_conditions(
     seed: int = 0,
     num_states: int = DEFAULT_NUM_STATES,
     quantile: float = DEFAULT_QUANTILE,
-    **_: Any,
 ) -> list[Calibration]:
     """
     The latency target of each model of a per-condition method on a device (see the module docstring).

@@ -256,8 +256,9 @@ def plan_device(
         for method in methods
         if method.adaptive
     }
+    condition_kwargs = {key: value for key, value in calibration_kwargs.items() if key != "penalty"}  # no adapter fitted
     conditions = {
-        method.name: calibrate_conditions(method, device, envs[method.name], num_states=num_states, **calibration_kwargs)
+        method.name: calibrate_conditions(method, device, envs[method.name], num_states=num_states, **condition_kwargs)
         for method in methods
         if isinstance(method, PerConditionMethod)
     }
