@@ -7,7 +7,7 @@ Reads the ``results.json`` that ``python -m sb3_modec evaluate --output DIR`` wr
   beats each (strictly higher success rate), ties, or loses; a cell without episodes (``-`` infeasible, ``no model``)
   counts as "not run", a win for whichever method ran;
 - per (device, method): the mean FLOPs at each budget, and whether they fall with the budget (non-increasing as
-  the budget decreases, and lower at the lowest budget than at the highest).
+  the budget decreases, within :data:`TOLERANCE`, and lower at the lowest budget than at the highest).
 
 Usage: ``python benchmarks/compare_cells.py docs/results/baselines_toy/results.json --reference MoDeC``
 """
@@ -18,6 +18,10 @@ import argparse
 import json
 from pathlib import Path
 from typing import Any
+
+#: Relative FLOPs difference between neighbouring budgets still counted as "not rising" (a step or two of an episode
+#: choosing another configuration moves a cell's mean by a few multiply-adds)
+TOLERANCE = 0.005
 
 
 def summarise(data: dict[str, Any], reference: str) -> str:
@@ -54,7 +58,7 @@ def summarise(data: dict[str, Any], reference: str) -> str:
         for method in methods:
             flops = [cells[(device["label"], b, method)]["mean_flops"] for b in budgets]
             run = [value for value in flops if value is not None]
-            falls = len(run) >= 2 and all(a <= b for a, b in zip(run, run[1:])) and run[0] < run[-1]
+            falls = len(run) >= 2 and all(a <= b * (1 + TOLERANCE) for a, b in zip(run, run[1:])) and run[0] < run[-1]
             texts = ["not run" if value is None else f"{value:.0f}" for value in flops]
             verdict = "yes" if falls else ("fewer than 2 cells run" if len(run) < 2 else "no")
             lines.append(f"| {device['label']} | {method} | {', '.join(texts)} | {verdict} |")
