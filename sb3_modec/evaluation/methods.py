@@ -255,13 +255,16 @@ def calibrate_method(
     :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
     """
     with method.using():
-        if isinstance(method, Method) and getattr(device, "runs_runtime", False):  # export on the states it visits
-            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime  # its module imports this one
+        on_runtime = isinstance(method, Method) and getattr(device, "runs_runtime", False)
+        if on_runtime:  # export on the states the policy visits
+            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_masks
 
             export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
-            policy_runtime(method.policy, getattr(device, "threads", 1), states=export_states)
+            runtime = policy_runtime(method.policy, getattr(device, "threads", 1), states=export_states)
         if states is None:
             states = rollout_states(method.policy, env, num_states, seed)
+        if on_runtime:  # sessions for every calibration pass before any is timed, as a deployment builds them at load
+            prepare_masks(method.policy, runtime, states)
         factories = [method.pass_factory(state, device) for state in states]
         samples = collect_latency_samples(
             device, factories, range(1, method.total_modules + 1), samples_per_k, label_by_budget=method.label_by_budget
