@@ -5,7 +5,8 @@ Usage: python benchmarks/latency_vs_k.py [--widths 64 256 1024] [--rounds 200] [
 Writes docs/results/latency_vs_k.md (tables, the issue's targets met or missed, the command, what ran beside it).
 
 Every timed call is one batch-1 pass. In every round each column runs all its (K, mask) calls one after the other,
-in a shuffled K order, as a control loop runs its policy step after step; the columns take turns round by round, so
+in a shuffled order of the (K, mask) pairs, as a control loop runs its policy step after step (a mask's session is not
+called twice in a row more often at one K than at another: K = N has one mask); the columns take turns round by round, so
 a change of the machine's load spreads over all of them. (Interleaving every call with the other columns' made each
 one cache-cold: after the eager torch pass, about 1 ms of Python and torch dispatch, the runtime's calls took 1.5-3x
 as long as in a loop of their own.) Each cell is the median over rounds x masks calls.
@@ -115,15 +116,17 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                 calls["prepacked"] = lambda k, index: prepacked.run_actor(observation, task, masks[k][index])
             for round_index in range(rounds + 5):  # 5 warm-up rounds
                 warm = round_index < 5
-                order = [int(k) for k in rng.permutation(list(masks))]
+                pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
+                order = [pairs[i] for i in rng.permutation(len(pairs))]
                 for column, call in calls.items():  # one column at a time (see the module docstring)
-                    for k in order:
-                        for index in range(1 if column == "deployed" else len(masks[k])):
-                            start = time.perf_counter()
-                            call(k, index)
-                            elapsed = time.perf_counter() - start
-                            if not warm:
-                                timings[column][k].append(elapsed)
+                    for k, index in order:
+                        if column == "deployed" and index > 0:
+                            continue
+                        start = time.perf_counter()
+                        call(k, index)
+                        elapsed = time.perf_counter() - start
+                        if not warm:
+                            timings[column][k].append(elapsed)
                 start = time.perf_counter()
                 runtime.full_action(observation, task)
                 if not warm:
@@ -265,7 +268,8 @@ def main() -> None:
         "then the actor on that mask (the whole step a board runs; pi_ms untrained, its mask on one env state).",
         "",
         f"{args.masks_per_k} random masks per K; each cell is the median of {args.rounds} rounds x {args.masks_per_k} "
-        "masks; in every round each column runs all its calls in a row (in a shuffled K order), as a control loop "
+        "masks; in every round each column runs all its calls in a row (in a shuffled order of the (K, mask) "
+        "pairs), as a control loop "
         "runs its policy, and the columns take turns.",
         "",
         "Targets (for the deployment runtime): latency(K = N/4) <= 1.3 x (FLOPs ratio) x latency(K = N) at widths 256 "
