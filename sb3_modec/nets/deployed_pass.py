@@ -92,26 +92,30 @@ class DeployedPlan:
             nonnegative = step.count == 0
         return needs
 
+    def head_outputs(self, head: int) -> int:
+        """Outputs of routing head ``head``: M x M routing logits, or the M final weights for the last head."""
+        return self.num_modules if head == self.num_layers - 1 else self.num_modules**2
+
     def routing_parameters(self, num_tasks: int, width: int, routing_width: int) -> int:
         """Weights and biases of the routing network that the pass reads (none if no routing head runs)."""
         if self.routing_heads == 0:
             return 0
-        m, r = self.num_modules, routing_width
+        r, m2 = routing_width, self.num_modules**2
         total = num_tasks * width + width * r + r  # h(task) (no bias), routing hidden
         for head in range(self.routing_heads):
-            outputs = m if head == self.num_layers - 1 else m * m
-            total += r * outputs + outputs + (head * m * m * r + r if head > 0 else 0)  # head, its condition
+            outputs = self.head_outputs(head)
+            total += r * outputs + outputs + (head * m2 * r + r if head > 0 else 0)  # head, its condition
         return total
 
     def flops(self, observation_dim: int, num_tasks: int, width: int, routing_width: int) -> int:
         """Multiply-adds of the pass: every matmul it runs and the weighted sums of its mixings."""
-        m, r = self.num_modules, routing_width
+        r = routing_width
         total = observation_dim * width  # f(s)
         if self.routing_heads > 0:
             total += num_tasks * width + width * r  # h(task), routing hidden
             for head in range(self.routing_heads):
-                total += r * (m if head == self.num_layers - 1 else m * m)  # routing head
-                total += head * m * m * r  # its condition on the previous heads' probabilities
+                total += r * self.head_outputs(head)  # routing head
+                total += head * self.num_modules**2 * r  # its condition on the previous heads' probabilities
         total += sum(count * width * width for count in self.counts)
         for step in self.steps:
             if step.mixing != "none":

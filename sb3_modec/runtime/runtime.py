@@ -141,14 +141,15 @@ class ModularRuntime:
             if not name.startswith(("mod", "sel"))
         }
         count = sum(1 for name in self._arrays if name.startswith("sel") and name.endswith(".w"))
-        self._selector_layers = [(self._arrays[f"sel{i}.w"], self._arrays[f"sel{i}.b"]) for i in range(count)]
-        if not self._selector_layers:
+        if count == 0:
             raise ValueError(f"{self.folder}: the weights hold no selector layers (sel0.w ...)")
         # The numpy selector's buffers: each layer's input ends with a 1 that multiplies the bias row of its
         # weights (W stacked on b), so a layer is one np.dot, then the ReLU, in place
-        self._selector_weights = [np.vstack([weight, bias[None]]) for weight, bias in self._selector_layers]
+        self._selector_weights = [
+            np.vstack([self._arrays[f"sel{i}.w"], self._arrays[f"sel{i}.b"][None]]) for i in range(count)
+        ]
         self._selector_input = np.ones(self.observation_dim + self.num_tasks + 2, np.float32)
-        self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight, _ in self._selector_layers]
+        self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight in self._selector_weights]
         self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
         # Every mask session reads its inputs from, and writes its action to, these buffers (bound once per session:
         # ``run_with_iobinding`` skips the per-call conversion of a feed dict, a few us of a step of tens)
@@ -269,16 +270,11 @@ class ModularRuntime:
             options.add_initializer("final.cols", self._value(previous.astype(np.int64)))
         path = self.folder / self.manifest["templates"][pattern]
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        feed = {
-            "observation": np.zeros((1, self.observation_dim), np.float32),
-            "task": np.zeros((1, self.num_tasks), np.float32),
-        }
         binding = session.io_binding()
         for name, value in zip(("observation", "task"), self._bound):
             binding.bind_ortvalue_input(name, value)
         binding.bind_ortvalue_output("action", self._bound[2])
         for _ in range(2):  # the first runs allocate; an episode's first call of this mask must not pay for that
-            session.run(None, feed)
             session.run_with_iobinding(binding)
         return session, binding
 
@@ -350,7 +346,7 @@ class ModularRuntime:
 
     def _run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
         self.calls += 1
-        bound = self._sessions.get(mask.tobytes())
+        bound = self._sessions.get(self._key(mask))
         if bound is not None:
             np.copyto(self._observation_buffer, observation)
             np.copyto(self._task_buffer, task)
