@@ -27,9 +27,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, PyTorchObs
-from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, SACPolicy
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 
 from sb3_modec.common.cost_fractions import covering_budget
+from sb3_modec.common.multitask_policy import MultiTaskSACPolicy
 from sb3_modec.common.multitask_sac import MultiTaskSAC
 from sb3_modec.common.observations import (
     ObservationTaskExtractor,
@@ -149,7 +150,7 @@ class ConfigurableActor(BasePolicy):
         return self(observation, deterministic)
 
 
-class BudgetedPolicy(SACPolicy):
+class BudgetedPolicy(MultiTaskSACPolicy):
     """
     SAC policy whose actor has C configurations and whose gate picks one per state within the budget K of the obs.
 
@@ -177,12 +178,9 @@ class BudgetedPolicy(SACPolicy):
         gate_arch: list[int] | None = None,
         selector: str = "gate",
         features_extractor_class: type[BaseFeaturesExtractor] = ObservationTaskExtractor,
-        use_sde: bool = False,
         **kwargs: Any,
     ) -> None:
         check_observation_space(observation_space)
-        if use_sde:
-            raise ValueError(f"{type(self).__name__} does not support gSDE (use_sde=True)")
         if selector not in ("gate", "full"):
             raise ValueError(f"Unknown initial selector {selector!r}, choose from ('gate', 'full')")
         #: N: the largest module budget K of the observation
@@ -196,14 +194,11 @@ class BudgetedPolicy(SACPolicy):
             lr_schedule,
             net_arch=net_arch,
             features_extractor_class=features_extractor_class,
-            use_sde=False,
             **kwargs,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        for key in ("use_sde", "log_std_init", "use_expln", "clip_mean"):
-            data.pop(key)
         data.update(gate_arch=self.gate_arch, selector=self.selector if self.selector != "fixed" else "gate")
         return data
 

@@ -18,10 +18,10 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
-from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_modec.baselines.budgets import check_target_budget
 from sb3_modec.common.cost_fractions import budget_resolution, covering_budget
+from sb3_modec.common.multitask_policy import MultiTaskSACPolicy
 from sb3_modec.common.multitask_sac import MultiTaskSAC
 from sb3_modec.common.observations import (
     OBSERVATION_KEYS,
@@ -33,7 +33,7 @@ from sb3_modec.devices.base import PassCost
 from sb3_modec.nets.masks import module_budget
 
 
-class PerConditionPolicy(SACPolicy):
+class PerConditionPolicy(MultiTaskSACPolicy):
     """
     SAC policy of a per-condition baseline: an MLP critic over (state, task) and an actor built by the subclass.
 
@@ -59,12 +59,9 @@ class PerConditionPolicy(SACPolicy):
         target_budget: int | None = None,
         net_arch: list[int] | dict[str, list[int]] | None = None,
         features_extractor_class: type[BaseFeaturesExtractor] = ObservationTaskExtractor,
-        use_sde: bool = False,
         **kwargs: Any,
     ) -> None:
         check_observation_space(observation_space)
-        if use_sde:
-            raise ValueError(f"{self.method_name} does not support gSDE (use_sde=True)")
         self.num_budgets = budget_resolution(observation_space)
         self._target_budget_arg = self.num_budgets if target_budget is None else target_budget
         super().__init__(
@@ -73,14 +70,11 @@ class PerConditionPolicy(SACPolicy):
             lr_schedule,
             net_arch=net_arch,
             features_extractor_class=features_extractor_class,
-            use_sde=False,
             **kwargs,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        for key in ("use_sde", "log_std_init", "use_expln", "clip_mean"):
-            data.pop(key)
         data.update(target_budget=self.target_budget)
         return data
 

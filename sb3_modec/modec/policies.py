@@ -23,9 +23,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
-from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, SACPolicy
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
+from sb3_modec.common.multitask_policy import MultiTaskSACPolicy
 from sb3_modec.common.observations import (
     ObservationTaskExtractor,
     check_observation,
@@ -136,7 +137,7 @@ class MoDeCActor(BasePolicy):
         return self(observation, deterministic)
 
 
-class MoDeCPolicy(SACPolicy):
+class MoDeCPolicy(MultiTaskSACPolicy):
     """
     SAC policy for MoDeC: the soft-modular actor takes its module mask from a selector.
 
@@ -185,12 +186,9 @@ class MoDeCPolicy(SACPolicy):
         ims_arch: list[int] | None = None,
         ms_arch: list[int] | None = None,
         features_extractor_class: type[BaseFeaturesExtractor] = ObservationTaskExtractor,
-        use_sde: bool = False,
         **kwargs: Any,
     ) -> None:
         check_observation_space(observation_space)
-        if use_sde:
-            raise ValueError("MoDeC does not support gSDE (use_sde=True)")
         total = num_layers * num_modules
         budget_high = int(observation_space["budget"].high[0])
         if budget_high != total:
@@ -220,16 +218,11 @@ class MoDeCPolicy(SACPolicy):
             lr_schedule,
             net_arch=net_arch,
             features_extractor_class=features_extractor_class,
-            use_sde=False,
             **kwargs,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.pop("use_sde")
-        data.pop("log_std_init")
-        data.pop("use_expln")
-        data.pop("clip_mean")
         data.update(self.modular_kwargs)
         data.update(self.selector_kwargs)
         data["selector"] = self.selector if self.selector != "fixed" else "ms"
