@@ -16,6 +16,7 @@ pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[e
 from sb3_modec import MoDeC, make_modec_env
 from sb3_modec.cli import main
 from sb3_modec.runtime import ModularRuntime, mask_key
+from sb3_modec.runtime import runtime as runtime_module
 from sb3_modec.runtime.export import check_runtime, export_runtime
 
 ENV_ID = "sb3_modec/ToyReach-v0"
@@ -207,29 +208,34 @@ def test_runtime_runs_without_torch_gymnasium_or_sb3(model, exported, tmp_path):
     np.testing.assert_allclose(np.array(output["actions"]), expected, atol=1e-5)
 
 
-def test_latency_falls_with_k_and_no_first_call_stall(tmp_path):
-    """Width 256: the K = N/4 pass is faster than the K = N one (a ratio of medians in one run, K interleaved), and
-    the first call of each prepared mask is no stall (the median first call within 3x the steady-state median)."""
+def test_latency_falls_with_k_and_no_first_call_stall(tmp_path, monkeypatch):
+    """
+    Width 256: the K = N/4 pass is faster than the K = N one (a ratio of medians in one run, K interleaved), and the
+    first call of each prepared mask is no stall.
+
+    A stall is a session built (or first run) inside the episode: once ``prepare`` has run, no session may be
+    constructed, and the first call of a mask is compared with the steady calls that also follow another mask's
+    call (the same cache state; a call repeated on one mask is cache-hot and up to ~4x faster).
+    """
     model = tiny_model(module_width=256)
     export_runtime(model.policy, tmp_path / "wide", num_states=1, check=0)
     rng = np.random.default_rng(0)
     masks = {k: [np.isin(np.arange(16), rng.choice(16, k, replace=False)) for _ in range(4)] for k in (4, 16)}
     runtime = ModularRuntime(tmp_path / "wide", masks=[])
     runtime.prepare(masks[4] + masks[16][:1])
+
+    def no_session(*args, **kwargs):
+        raise AssertionError("a session was built during the episode")
+
+    monkeypatch.setattr(runtime_module.ort, "InferenceSession", no_session)
     obs = env_observations(1)[0]
     observation, task = obs["observation"], obs["task"]
-    first_ratios = []
+    first_calls = []
     for mask in masks[4]:
+        runtime.run_actor(observation, task, masks[16][0])
         start = time.perf_counter()
         runtime.run_actor(observation, task, mask)
-        first = time.perf_counter() - start
-        steady = []
-        for _ in range(30):
-            start = time.perf_counter()
-            runtime.run_actor(observation, task, mask)
-            steady.append(time.perf_counter() - start)
-        first_ratios.append(first / np.median(steady))
-    assert np.median(first_ratios) < 3.0
+        first_calls.append(time.perf_counter() - start)
     timings = {4: [], 16: []}
     for _ in range(100):
         for k in (4, 16):
@@ -238,6 +244,7 @@ def test_latency_falls_with_k_and_no_first_call_stall(tmp_path):
                 runtime.run_actor(observation, task, mask)
                 timings[k].append(time.perf_counter() - start)
     assert runtime.misses == 0
+    assert np.median(first_calls) < 3.0 * np.median(timings[4])
     assert np.median(timings[4]) < 0.8 * np.median(timings[16])
 
 
