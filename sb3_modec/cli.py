@@ -29,6 +29,7 @@ from sb3_modec.devices.calibration import save_latency_samples
 from sb3_modec.evaluation.constrained import DEFAULT_NUM_BUDGETS, ON_INFEASIBLE_CELLS, evaluate_constrained
 from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
+    EVAL_QUANTILE,
     EVAL_SAMPLES_PER_K,
     METHOD_SUFFIXES,
     EvaluationMethod,
@@ -160,6 +161,7 @@ def evaluate(args: argparse.Namespace) -> None:
         num_budgets=args.num_budgets,
         samples_per_k=args.samples_per_k,
         penalty=args.penalty,
+        quantile=args.quantile,
         safety_margin=args.safety_margin,
         on_infeasible=args.on_infeasible,
         seed=args.seed,
@@ -182,7 +184,15 @@ def calibrate(args: argparse.Namespace) -> None:
     method = Method(args.selector, model.policy, args.selector)
     env = make_modec_env(args.env, num_modules=model.policy.total_modules)
     calibration = calibrate_method(
-        method, device, env, args.samples_per_k, args.penalty, args.safety_margin, args.seed, num_states=args.num_states
+        method,
+        device,
+        env,
+        args.samples_per_k,
+        args.penalty,
+        args.safety_margin,
+        args.seed,
+        num_states=args.num_states,
+        quantile=args.quantile,
     )
     calibration.adapter.save(args.output)
     print(f"{device.description}\n{calibration.adapter}\nDevice adapter written to {args.output}")
@@ -241,6 +251,9 @@ def add_calibration_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env", default=TOY_ENV, help="gymnasium id the model was trained on (default: %(default)s)")
     parser.add_argument("--samples-per-k", type=int, default=EVAL_SAMPLES_PER_K, help="calibration samples per K")
     parser.add_argument("--penalty", type=float, default=EVAL_PENALTY, help="p of eq. 13 (<= 0)")
+    parser.add_argument(
+        "--quantile", type=float, default=EVAL_QUANTILE, help="latency percentile the calibration targets, in (0, 1)"
+    )
     parser.add_argument(
         "--safety-margin",
         type=float,

@@ -192,6 +192,9 @@ def test_budget_below_minimum(model):
     kwargs = dict(env_id=ENV_ID, n_episodes=1, samples_per_k=2, env_kwargs=dict(max_episode_steps=5))
     with pytest.raises(ValueError, match="no K can meet it, K=1 needs at least"):
         evaluate_constrained(methods, ["orin"], budgets=[0.1, 5.0], **kwargs)
+    for quantile in (0.0, 1.0):
+        with pytest.raises(ValueError, match=r"quantile must be in \(0, 1\)"):
+            evaluate_constrained(methods, ["orin"], budgets=[5.0], quantile=quantile, **kwargs)
     results = evaluate_constrained(methods, ["orin"], budgets=[0.1, 5.0], on_infeasible="min_k", **kwargs)
     low = results.cell("orin (simulated)", 0.1, "MoDeC")
     assert not low.feasible and low.violations == low.steps > 0 and low.mean_k == 1

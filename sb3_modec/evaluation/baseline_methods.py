@@ -44,7 +44,8 @@ from sb3_modec.common.budgets import MovingBudget
 from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
-from sb3_modec.devices.calibration import DEFAULT_QUANTILE, PassFactory, collect_latency_samples, latency_targets
+from sb3_modec.devices.calibration import PassFactory, collect_latency_samples, latency_targets
+from sb3_modec.evaluation.methods import EVAL_QUANTILE
 from sb3_modec.evaluation.results import Budget, Calibration
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
@@ -266,7 +267,7 @@ def calibrate_conditions(
     safety_margin: Optional[float] = None,
     seed: int = 0,
     num_states: int = DEFAULT_NUM_STATES,
-    quantile: float = DEFAULT_QUANTILE,
+    quantile: float = EVAL_QUANTILE,
 ) -> list[Calibration]:
     """
     The latency target of each model of a per-condition method on a device (see the module docstring).

@@ -49,7 +49,7 @@ from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
 from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
-from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, EvaluationMethod, calibrate_method
+from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_QUANTILE, EVAL_SAMPLES_PER_K, EvaluationMethod, calibrate_method
 from sb3_modec.evaluation.results import Budget, Calibration, CellResult, ConstrainedResults
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
@@ -290,6 +290,20 @@ def plan_device(
     return DevicePlan(device, calibrations, [*checked, *moving], derived, conditions)
 
 
+def check_settings(names: Sequence[str], num_devices: int, n_episodes: int, quantile: float, on_infeasible: str) -> None:
+    """The checks of :func:`evaluate_constrained`'s arguments that run before any calibration (``ValueError``)."""
+    if len(names) == 0 or len(set(names)) != len(names):
+        raise ValueError(f"give at least one method, with unique names; got {list(names)}")
+    if num_devices == 0:
+        raise ValueError("no devices to evaluate on")
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if not 0 < quantile < 1:
+        raise ValueError(f"the calibration's quantile must be in (0, 1), got {quantile}")
+    if on_infeasible not in ON_INFEASIBLE_CELLS:
+        raise ValueError(f"on_infeasible must be one of {ON_INFEASIBLE_CELLS}, got {on_infeasible!r}")
+
+
 def evaluate_constrained(
     methods: Sequence[EvaluationMethod],
     devices: Sequence[Union[str, Device]],
@@ -299,6 +313,7 @@ def evaluate_constrained(
     num_budgets: int = DEFAULT_NUM_BUDGETS,
     samples_per_k: int = EVAL_SAMPLES_PER_K,
     penalty: float = EVAL_PENALTY,
+    quantile: float = EVAL_QUANTILE,
     safety_margin: Optional[float] = None,
     on_infeasible: str = "skip",
     seed: int = 0,
@@ -325,6 +340,7 @@ def evaluate_constrained(
     :param num_budgets: Number of derived budgets per device
     :param samples_per_k: Calibration samples per K
     :param penalty: p of eq. 13 for the adapters
+    :param quantile: The latency percentile every calibration targets (adapters and per-condition models alike)
     :param safety_margin: ``None`` (default): each adapter's headroom is measured from the spread of its device's
         samples (:func:`~sb3_modec.devices.calibration.spread_factor`); a number >= 0: that fixed fraction instead
     :param on_infeasible: ``"skip"`` or ``"min_k"``, see the module docstring
@@ -344,14 +360,7 @@ def evaluate_constrained(
         slowest calibration sample of any
     """
     names = [method.name for method in methods]
-    if len(names) == 0 or len(set(names)) != len(names):
-        raise ValueError(f"give at least one method, with unique names; got {names}")
-    if len(devices) == 0:
-        raise ValueError("no devices to evaluate on")
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    if on_infeasible not in ON_INFEASIBLE_CELLS:
-        raise ValueError(f"on_infeasible must be one of {ON_INFEASIBLE_CELLS}, got {on_infeasible!r}")
+    check_settings(names, len(devices), n_episodes, quantile, on_infeasible)
     loaded = [load_device(spec, seed=seed) if isinstance(spec, str) else spec for spec in devices]
     if isinstance(budgets, Mapping):
         unknown = sorted(set(budgets) - {device.name for device in loaded})
@@ -365,7 +374,9 @@ def evaluate_constrained(
     online_kwargs = (dict(online_adapter) if isinstance(online_adapter, Mapping) else {}) if online_adapter else None
     if online_kwargs is not None:
         OnlineDeviceAdapter.check_settings(**online_kwargs)
-    calibration_kwargs = dict(samples_per_k=samples_per_k, penalty=penalty, safety_margin=safety_margin, seed=seed)
+    calibration_kwargs = dict(
+        samples_per_k=samples_per_k, penalty=penalty, quantile=quantile, safety_margin=safety_margin, seed=seed
+    )
     states = {}
     for method in methods:
         if method.adaptive:

@@ -23,7 +23,7 @@ from gymnasium import spaces
 from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
-from sb3_modec.devices.calibration import DEFAULT_QUANTILE, PassFactory, collect_latency_samples, fit_percentile_adapter
+from sb3_modec.devices.calibration import PassFactory, collect_latency_samples, fit_percentile_adapter
 from sb3_modec.evaluation.results import Calibration
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 from sb3_modec.modec.policies import MoDeCPolicy
@@ -32,12 +32,18 @@ from sb3_modec.modec.policies import MoDeCPolicy
 LEARNED_SELECTORS = ("ms", "ims")
 #: Method name of each selector, after the model's name
 METHOD_SUFFIXES = {"ms": "", "ims": "-I", "random": " (random modules)", "full": " (full net)"}
-#: The evaluation's calibration (see :func:`calibrate_method`): each K timed once on each of
-#: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 32 samples per K (512 for N = 16, enough
-#: to bound the 99th percentile of the pooled spread, see :func:`~sb3_modec.devices.calibration.spread_factor`).
+#: The evaluation's calibration (see :func:`calibrate_method`): each K timed twice on each of
+#: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 64 samples per K (1024 for N = 16, enough
+#: to bound the :data:`EVAL_QUANTILE` of the pooled spread below the largest sample, see
+#: :func:`~sb3_modec.devices.calibration.spread_factor`).
 #: p = -3 (eq. 13): the percentile targets already carry the tail, so the penalty only has to keep pi_da below
 #: targets that are not monotone in K.
-EVAL_SAMPLES_PER_K = 32
+EVAL_SAMPLES_PER_K = 64
+#: The latency percentile the evaluation's adapters target: a per-step violation rate of 0.5%, half the 1% a cell is
+#: judged by. A cell's rate is a binomial sample over its ~10^3 steps, and the device drifts between calibration and
+#: evaluation; a calibration aimed at exactly 1% puts about half the cells above 1% (measured on the host: cells at
+#: 0-2.6% with the 99th percentile, ``docs/results/host_constrained.md``).
+EVAL_QUANTILE = 0.995
 EVAL_PENALTY = -3.0
 
 
@@ -226,7 +232,7 @@ def calibrate_method(
     safety_margin: Optional[float] = None,
     seed: int = 0,
     num_states: int = DEFAULT_NUM_STATES,
-    quantile: float = DEFAULT_QUANTILE,
+    quantile: float = EVAL_QUANTILE,
     states: Optional[Sequence[dict[str, np.ndarray]]] = None,
 ) -> Calibration:
     """
