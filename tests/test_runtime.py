@@ -215,7 +215,8 @@ def test_latency_falls_with_k_and_no_first_call_stall(tmp_path, monkeypatch):
 
     A stall is a session built (or first run) inside the episode: once ``prepare`` has run, no session may be
     constructed, and the first call of a mask is compared with the steady calls that also follow another mask's
-    call (the same cache state; a call repeated on one mask is cache-hot and up to ~4x faster).
+    call (the same cache state; a call repeated on one mask is cache-hot and up to ~4x faster) in the rounds right
+    after them.
     """
     model = tiny_model(module_width=256)
     export_runtime(model.policy, tmp_path / "wide", num_states=1, check=0)
@@ -230,21 +231,17 @@ def test_latency_falls_with_k_and_no_first_call_stall(tmp_path, monkeypatch):
     monkeypatch.setattr(runtime_module.ort, "InferenceSession", no_session)
     obs = env_observations(1)[0]
     observation, task = obs["observation"], obs["task"]
-    first_calls = []
-    for mask in masks[4]:
-        runtime.run_actor(observation, task, masks[16][0])
-        start = time.perf_counter()
-        runtime.run_actor(observation, task, mask)
-        first_calls.append(time.perf_counter() - start)
-    timings = {4: [], 16: []}
-    for _ in range(100):
+    first_calls, timings = [], {4: [], 16: []}
+    for round_index in range(100):
         for k in (4, 16):
             for mask in masks[k][:1] if k == 16 else masks[k]:
                 start = time.perf_counter()
                 runtime.run_actor(observation, task, mask)
-                timings[k].append(time.perf_counter() - start)
+                elapsed = time.perf_counter() - start
+                (first_calls if round_index == 0 and k == 4 else timings[k]).append(elapsed)
     assert runtime.misses == 0
-    assert np.median(first_calls) < 3.0 * np.median(timings[4])
+    # against the calls right after them (a shared machine's speed drifts over seconds)
+    assert np.median(first_calls) < 3.0 * np.median(timings[4][:40])
     assert np.median(timings[4]) < 0.8 * np.median(timings[16])
 
 
