@@ -38,10 +38,8 @@ from sb3_modec.runtime.graphs import (
     template_graph,
     template_name,
 )
+from sb3_modec.runtime.manifest import MANIFEST_FILE, MANIFEST_FORMAT, MANIFEST_VERSION
 from sb3_modec.runtime.runtime import (
-    MANIFEST_FILE,
-    MANIFEST_FORMAT,
-    MANIFEST_VERSION,
     SELECTOR_FILE,
     ModularRuntime,
     load_manifest,

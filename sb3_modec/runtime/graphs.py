@@ -122,6 +122,14 @@ class GraphBuilder:
     def gemm(self, x: str, weight: str, bias: str) -> str:
         return self.op("Gemm", [x, weight, bias])
 
+    def mlp(self, x: str, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> str:
+        """An MLP with ReLU between its layers, its weights embedded: ``layers`` are (W (in, out), b (out,))."""
+        for index, (weight, bias) in enumerate(layers):
+            x = self.gemm(x, self.constant(weight), self.constant(bias))
+            if index < len(layers) - 1:
+                x = self.op("Relu", [x])
+        return x
+
     def model(self, inputs: list[onnx.ValueInfoProto], outputs: list[onnx.ValueInfoProto], name: str) -> onnx.ModelProto:
         graph = helper.make_graph(self.nodes, name, inputs, outputs, list(self.initializers.values()))
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET_VERSION)], producer_name="sb3_modec")
@@ -144,11 +152,7 @@ def selector_graph(layers: list[tuple[np.ndarray, np.ndarray]], observation_dim:
         and outputs ``scores`` (B, N) and ``indices`` (B, K), the K best-scoring modules
     """
     builder = GraphBuilder()
-    x = builder.op("Concat", ["observation", "task", "k_fraction"], axis=1)
-    for index, (weight, bias) in enumerate(layers):
-        x = builder.gemm(x, builder.constant(weight), builder.constant(bias))
-        if index < len(layers) - 1:
-            x = builder.op("Relu", [x])
+    x = builder.mlp(builder.op("Concat", ["observation", "task", "k_fraction"], axis=1), layers)
     builder.nodes.append(helper.make_node("Identity", [x], ["scores"]))
     builder.nodes.append(helper.make_node("TopK", ["scores", "k"], ["top_scores", "indices"], axis=-1, largest=1, sorted=1))
     inputs = [
@@ -188,23 +192,39 @@ def _routing(builder: GraphBuilder, num_layers: int, num_modules: int) -> tuple[
     return builder.op("Relu", [encoded]), probs, final
 
 
-def _head(builder: GraphBuilder, latent: str) -> str:
+def action_head(
+    builder: GraphBuilder, mean: str, low: np.ndarray, high: np.ndarray, bounds: tuple[str, str] | None = None
+) -> str:
     """
-    Deterministic action in the env's bounds: tanh(mu(latent)) unscaled as SB3's ``unscale_action``
-    (``low + (a + 1) (high - low) / 2``, folded into one scale and one shift), then clipped to the bounds against
-    float rounding. With bounds of [-1, 1] the action is tanh(mu(latent)) itself (2 operators,
-    :func:`~sb3_modec.nets.deployed_pass.action_head_kernels`).
+    Deterministic action in the env's bounds from the Gaussian's mean: tanh(mean) unscaled as SB3's
+    ``unscale_action`` (``low + (a + 1) (high - low) / 2``, folded into one scale and one shift), then clipped to the
+    bounds against float rounding, as the graph's output ``action``. With bounds of [-1, 1] the action is tanh(mean)
+    itself (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels` counts the operators).
+
+    :param builder: The graph
+    :param mean: The mean's tensor
+    :param low: The action space's lower bounds
+    :param high: Its upper bounds
+    :param bounds: Names of initializers holding ``(low, high)`` for the clip (default: embedded constants)
     """
-    assert builder.layout is not None
-    action = builder.op("Tanh", [builder.gemm(latent, builder.external("mu.w"), builder.external("mu.b"))])
-    low, high = builder.layout.arrays["low"], builder.layout.arrays["high"]
+    action = builder.op("Tanh", [mean])
     if not unit_action_bounds(low, high):
         half_range = builder.constant(((high - low) / 2).astype(np.float32), "half_range")
         middle = builder.constant((low + (high - low) / 2).astype(np.float32), "middle")
         unscaled = builder.op("Add", [builder.op("Mul", [action, half_range]), middle])
-        action = builder.op("Max", [builder.op("Min", [unscaled, builder.external("high")]), builder.external("low")])
+        low_name, high_name = bounds or (builder.constant(low.astype(np.float32)), builder.constant(high.astype(np.float32)))
+        action = builder.op("Max", [builder.op("Min", [unscaled, high_name]), low_name])
     builder.nodes.append(helper.make_node("Identity", [action], ["action"]))
     return action
+
+
+def _head(builder: GraphBuilder, latent: str) -> str:
+    """The actor's action head, mu's weights and the bounds read from the weights file (:func:`action_head`)."""
+    assert builder.layout is not None
+    mean = builder.gemm(latent, builder.external("mu.w"), builder.external("mu.b"))
+    low, high = builder.layout.arrays["low"], builder.layout.arrays["high"]
+    bounds = None if unit_action_bounds(low, high) else (builder.external("low"), builder.external("high"))
+    return action_head(builder, mean, low, high, bounds)
 
 
 def _renormalise(builder: GraphBuilder, weights: str) -> str:

@@ -36,11 +36,10 @@ from typing import Union
 import numpy as np
 import onnxruntime as ort
 
-from sb3_modec.common.json_files import read_json_file
+from sb3_modec.runtime.base import StepRuntime
+from sb3_modec.runtime.manifest import check_contents, read_manifest
+from sb3_modec.runtime.sessions import BoundSession, session_options
 
-MANIFEST_FILE = "manifest.json"
-MANIFEST_FORMAT = "sb3-modec-runtime"
-MANIFEST_VERSION = 2  # 2: templates laid out by sb3_modec.nets.deployed_pass (routing pruned, logit pairs)
 #: The graph files the runtime opens, relative to the folder (the templates are listed in the manifest)
 SELECTOR_FILE = "selector.onnx"
 GENERIC_FILE = "generic.onnx"
@@ -55,29 +54,14 @@ def mask_key(mask: np.ndarray) -> str:
 
 def load_manifest(folder: Union[str, Path]) -> dict:
     """
-    Read and check an exported folder's manifest, with a clear ``ValueError`` for a missing, foreign or corrupt one.
+    Read and check a MoDeC export's manifest, with a clear ``ValueError`` for a missing, foreign or corrupt one.
 
     :param folder: The folder written by ``python -m sb3_modec export``
     """
     folder = Path(folder)
-    path = folder / MANIFEST_FILE
-    if not folder.is_dir():
-        raise ValueError(f"exported runtime folder not found: {folder}")
-    if not path.is_file():
-        raise ValueError(f"{folder} is not an exported MoDeC runtime folder: it has no {MANIFEST_FILE}")
-    try:
-        manifest = read_json_file(path, MANIFEST_FORMAT, MANIFEST_VERSION, "MoDeC runtime manifest")
-    except (OSError, UnicodeDecodeError, ValueError) as error:  # json.JSONDecodeError is a ValueError
-        raise ValueError(f"{path}: not a readable MoDeC runtime manifest ({error})") from error
-    missing = [key for key in REQUIRED_KEYS if key not in manifest]
-    if missing:
-        raise ValueError(f"{path}: the manifest lacks the keys {missing}")
-    files = [SELECTOR_FILE, GENERIC_FILE, WEIGHTS_FILE, *manifest["templates"].values()]
-    absent = [name for name in files if not (folder / name).is_file()]
-    if absent:
-        raise ValueError(
-            f"{folder}: files listed by the manifest are missing: {absent[:5]}{' ...' if len(absent) > 5 else ''}"
-        )
+    manifest = read_manifest(folder, ("modec",))
+    templates = list(manifest.get("templates", {}).values())
+    check_contents(folder, manifest, REQUIRED_KEYS, [SELECTOR_FILE, GENERIC_FILE, WEIGHTS_FILE, *templates])
     expected = sum(4 * int(np.prod(shape)) for _, shape in manifest["weights"].values())
     actual = (folder / WEIGHTS_FILE).stat().st_size
     if actual != expected:
@@ -87,7 +71,7 @@ def load_manifest(folder: Union[str, Path]) -> dict:
     return manifest
 
 
-class ModularRuntime:
+class ModularRuntime(StepRuntime):
     """
     Batch-1 deployed pass of an exported MoDeC policy: pi_ms's top-K mask, then only the selected modules.
 
@@ -112,24 +96,17 @@ class ModularRuntime:
         selector: str = "numpy",
         prepack: bool = False,
     ) -> None:
-        if threads < 1:
-            raise ValueError(f"threads must be >= 1, got {threads}")
         if selector not in ("numpy", "onnx"):
             raise ValueError(f"selector must be 'numpy' or 'onnx', got {selector!r}")
         self.selector = selector
         self.prepack = prepack
         if max_sessions < 0:
             raise ValueError(f"max_sessions must be >= 0, got {max_sessions}")
-        self.folder = Path(folder)
-        self.manifest = load_manifest(self.folder)
-        self.threads = threads
+        super().__init__(folder, load_manifest(folder), threads)
         self.max_sessions = max_sessions
         self.num_layers = int(self.manifest["num_layers"])
         self.num_modules = int(self.manifest["num_modules"])
         self.total_modules = self.num_layers * self.num_modules
-        self.observation_dim = int(self.manifest["observation_dim"])
-        self.num_tasks = int(self.manifest["num_tasks"])
-        self.action_dim = int(self.manifest["action_dim"])
         flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
         self._arrays: dict[str, np.ndarray] = {}
         for name, (offset, shape) in self.manifest["weights"].items():
@@ -150,15 +127,8 @@ class ModularRuntime:
         ]
         self._selector_input = np.ones(self.observation_dim + self.num_tasks + 2, np.float32)
         self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight in self._selector_weights]
-        self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
-        # Every mask session reads its inputs from, and writes its action to, these buffers (bound once per session:
-        # ``run_with_iobinding`` skips the per-call conversion of a feed dict, a few us of a step of tens)
-        self._observation_buffer = np.zeros((1, self.observation_dim), np.float32)
-        self._task_buffer = np.zeros((1, self.num_tasks), np.float32)
-        self._action_buffer = np.zeros((1, self.action_dim), np.float32)
-        self._bound = [self._value(buffer) for buffer in (self._observation_buffer, self._task_buffer, self._action_buffer)]
-        # the session of each (N,) bool mask, by the mask's bytes, with its binding to the buffers
-        self._sessions: dict[bytes, tuple[ort.InferenceSession, ort.IOBinding]] = {}
+        # the session of each (N,) bool mask, by the mask's bytes, bound to the buffers
+        self._sessions: dict[bytes, BoundSession] = {}
         self._selector = ort.InferenceSession(
             str(self.folder / SELECTOR_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
@@ -174,14 +144,8 @@ class ModularRuntime:
         self.prepare(self.manifest["masks"] if masks is None else masks)
 
     def _options(self) -> ort.SessionOptions:
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.log_severity_level = 3
         # Shared weights: by default no per-session packed copy of each Gemm's weights
-        options.add_session_config_entry("session.disable_prepacking", "0" if self.prepack else "1")
-        return options
+        return session_options(self.threads, self.prepack)
 
     def _warm_generic(self) -> None:
         observation = np.zeros((1, self.observation_dim), np.float32)
@@ -243,7 +207,7 @@ class ModularRuntime:
             built += 1
         return built
 
-    def _specialise(self, mask: np.ndarray) -> tuple[ort.InferenceSession, ort.IOBinding]:
+    def _specialise(self, mask: np.ndarray) -> BoundSession:
         """The session of one mask: its count pattern's template with the slots bound to the selected modules."""
         layer_mask = mask.reshape(self.num_layers, self.num_modules)
         pattern = self._pattern(mask)
@@ -269,29 +233,7 @@ class ModularRuntime:
         if previous is not None:
             options.add_initializer("final.cols", self._value(previous.astype(np.int64)))
         path = self.folder / self.manifest["templates"][pattern]
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        binding = session.io_binding()
-        for name, value in zip(("observation", "task"), self._bound):
-            binding.bind_ortvalue_input(name, value)
-        binding.bind_ortvalue_output("action", self._bound[2])
-        for _ in range(2):  # the first runs allocate; an episode's first call of this mask must not pay for that
-            session.run_with_iobinding(binding)
-        return session, binding
-
-    def _value(self, array: np.ndarray) -> ort.OrtValue:
-        value = ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array))
-        self._keep_alive.append(value)  # the OrtValue holds its numpy array
-        return value
-
-    def _inputs(self, observation: np.ndarray, task: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        observation = np.asarray(observation, dtype=np.float32).reshape(1, -1)
-        task = np.asarray(task, dtype=np.float32).reshape(1, -1)
-        if observation.shape[1] != self.observation_dim or task.shape[1] != self.num_tasks:
-            raise ValueError(
-                f"expected one observation of {self.observation_dim} values and a task one-hot of {self.num_tasks}, "
-                f"got {observation.shape[1]} and {task.shape[1]}"
-            )
-        return observation, task
+        return BoundSession(path, options, self._inputs_bound, self._action_bound)
 
     def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """
@@ -348,9 +290,8 @@ class ModularRuntime:
         self.calls += 1
         bound = self._sessions.get(self._key(mask))
         if bound is not None:
-            np.copyto(self._observation_buffer, observation)
-            np.copyto(self._task_buffer, task)
-            bound[0].run_with_iobinding(bound[1])
+            self._write_inputs(observation, task)
+            bound.run()
             return self._action_buffer[0].copy()
         self.misses += 1
         self.missed_masks.add(mask_key(mask))
@@ -375,14 +316,6 @@ class ModularRuntime:
         """
         observation, task = self._inputs(observation, task)
         return self._run_actor(observation, task, self._select(observation, task, k))
-
-    def predict(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """:meth:`act` on MoDeC's Dict observation, K read from ``observation["budget"][0]``."""
-        return self.act(
-            observation["observation"],
-            observation["task"],
-            round(float(np.asarray(observation["budget"]).reshape(-1)[0])),
-        )
 
     def full_action(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
         """The full net's deployed pass (every module, no selector), on its own specialised session."""

@@ -1,0 +1,83 @@
+"""What every runtime of the package shares: one observation in, one deterministic action out (numpy + onnxruntime).
+
+A runtime loads an exported folder (:mod:`sb3_modec.runtime.manifest`) and runs its method's deployed batch-1 pass:
+its configuration choice (MoDeC's pi_ms, a baseline's gate, control nodes or path gates), then only the chosen
+configuration's graph. Its sessions read the step's inputs from, and write the action to, buffers allocated once
+(:class:`~sb3_modec.runtime.sessions.BoundSession`), which this base holds.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+import onnxruntime as ort
+
+from sb3_modec.runtime.sessions import ort_value, session_options
+
+
+class StepRuntime(ABC):
+    """
+    The deployed pass of one exported model on one observation.
+
+    Not thread-safe: the sessions share input and output buffers (one runtime per control thread).
+
+    :param folder: The exported folder
+    :param manifest: Its manifest, read and checked by the subclass
+    :param threads: ONNX Runtime intra-op threads (1: the deployment setting, and the fastest at batch 1)
+    """
+
+    def __init__(self, folder: Union[str, Path], manifest: dict, threads: int = 1) -> None:
+        session_options(threads)  # validates threads
+        self.folder = Path(folder)
+        self.manifest = manifest
+        self.threads = threads
+        self.observation_dim = int(manifest["observation_dim"])
+        self.num_tasks = int(manifest["num_tasks"])
+        self.action_dim = int(manifest["action_dim"])
+        self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
+        self._observation_buffer = np.zeros((1, self.observation_dim), np.float32)
+        self._task_buffer = np.zeros((1, self.num_tasks), np.float32)
+        self._action_buffer = np.zeros((1, self.action_dim), np.float32)
+        #: The buffers as the sessions bind them: inputs ``observation`` and ``task``, output ``action``
+        self._inputs_bound = {"observation": self._value(self._observation_buffer), "task": self._value(self._task_buffer)}
+        self._action_bound = {"action": self._value(self._action_buffer)}
+
+    def _value(self, array: np.ndarray) -> ort.OrtValue:
+        return ort_value(array, self._keep_alive)
+
+    def _inputs(self, observation: np.ndarray, task: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        observation = np.asarray(observation, dtype=np.float32).reshape(1, -1)
+        task = np.asarray(task, dtype=np.float32).reshape(1, -1)
+        if observation.shape[1] != self.observation_dim or task.shape[1] != self.num_tasks:
+            raise ValueError(
+                f"expected one observation of {self.observation_dim} values and a task one-hot of {self.num_tasks}, "
+                f"got {observation.shape[1]} and {task.shape[1]}"
+            )
+        return observation, task
+
+    def _write_inputs(self, observation: np.ndarray, task: np.ndarray) -> None:
+        """Copy one step's (checked) inputs into the bound buffers."""
+        np.copyto(self._observation_buffer, observation)
+        np.copyto(self._task_buffer, task)
+
+    @abstractmethod
+    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        The deployed pass on one state: the configuration choice for the module budget K, then that configuration.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: The module budget K of the observation, 1..N
+        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)`` returns
+        """
+
+    def predict(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """:meth:`act` on the package's Dict observation, K read from ``observation["budget"][0]``."""
+        return self.act(
+            observation["observation"],
+            observation["task"],
+            round(float(np.asarray(observation["budget"]).reshape(-1)[0])),
+        )
