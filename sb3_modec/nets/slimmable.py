@@ -65,6 +65,14 @@ class SlimmableMLP(nn.Module):
         widths = self.widths(index)
         return list(zip([self.input_dim, *widths], [*widths, self.output_dim]))
 
+    def sliced(self, index: int | None = None) -> list[tuple[th.Tensor, th.Tensor]]:
+        """(weight (out, in), bias (out,)) of each layer at a width: views of the full weights (``None``: the widest)."""
+        index = self.num_widths - 1 if index is None else index
+        return [
+            (layer.weight[:width_out, :width_in], layer.bias[:width_out])
+            for layer, (width_in, width_out) in zip(self.layers, self._shapes(index))
+        ]
+
     def forward(self, x: th.Tensor, index: int | None = None) -> th.Tensor:
         """
         Run the MLP at one width.
@@ -72,11 +80,10 @@ class SlimmableMLP(nn.Module):
         :param x: (B, input_dim) inputs
         :param index: Width index, ``None`` for the widest
         """
-        index = self.num_widths - 1 if index is None else index
-        shapes = self._shapes(index)
-        for number, (layer, (width_in, width_out)) in enumerate(zip(self.layers, shapes)):
-            x = F.linear(x, layer.weight[:width_out, :width_in], layer.bias[:width_out])
-            if number < len(self.layers) - 1:
+        layers = self.sliced(index)
+        for number, (weight, bias) in enumerate(layers):
+            x = F.linear(x, weight, bias)
+            if number < len(layers) - 1:
                 x = F.relu(x)
         return x
 

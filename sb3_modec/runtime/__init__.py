@@ -1,11 +1,17 @@
 """
-The deployment runtime: exported graphs run with ONNX Runtime, only the selected modules (numpy + onnxruntime only).
+The deployment runtime: exported graphs run with ONNX Runtime, only the chosen configuration (numpy + onnxruntime only).
 
-``python -m sb3_modec export --model model.zip --output DIR`` writes the folder :class:`ModularRuntime` loads;
-:mod:`sb3_modec.runtime.export` (torch, onnx) writes it. Importing this package imports neither torch, gymnasium
-nor Stable-Baselines3, so it runs on a board with ``pip install numpy onnxruntime`` and this package's files.
+``python -m sb3_modec export --model model.zip --output DIR`` writes the folder a runtime loads:
+:mod:`sb3_modec.runtime.export` (MoDeC) and :mod:`sb3_modec.runtime.baseline_export` (the baselines; torch, onnx)
+write it, and :func:`load_runtime` loads it with its method's runtime: :class:`ModularRuntime` (MoDeC: pi_ms, then
+only the selected modules) or :class:`BudgetedRuntime` (DS-Net, RL-AA: the gate, then the chosen width or actor).
+Importing this package imports neither torch, gymnasium nor Stable-Baselines3, so it runs on a board with
+``pip install numpy onnxruntime`` and this package's files.
 """
 
-from sb3_modec.runtime.runtime import ModularRuntime, load_manifest, load_runtime, mask_key
+from sb3_modec.runtime.base import StepRuntime
+from sb3_modec.runtime.budgeted import BudgetedRuntime
+from sb3_modec.runtime.load import load_runtime
+from sb3_modec.runtime.runtime import ModularRuntime, load_manifest, mask_key
 
-__all__ = ["ModularRuntime", "load_manifest", "load_runtime", "mask_key"]
+__all__ = ["BudgetedRuntime", "ModularRuntime", "StepRuntime", "load_manifest", "load_runtime", "mask_key"]

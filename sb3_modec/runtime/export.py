@@ -23,10 +23,11 @@ import onnx
 import onnxruntime
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 
 from sb3_modec.common.json_files import write_json_file
-from sb3_modec.modec.policies import MoDeCPolicy
+from sb3_modec.modec.policies import MoDeCActor, MoDeCPolicy
 from sb3_modec.runtime.graphs import (
     GENERIC_NAME,
     WEIGHTS_FILE,
@@ -38,11 +39,10 @@ from sb3_modec.runtime.graphs import (
     template_graph,
     template_name,
 )
-from sb3_modec.runtime.manifest import MANIFEST_FILE, MANIFEST_FORMAT, MANIFEST_VERSION
+from sb3_modec.runtime.manifest import MANIFEST_FILE, MANIFEST_FORMAT, MANIFEST_VERSION, read_manifest
 from sb3_modec.runtime.runtime import (
     SELECTOR_FILE,
     ModularRuntime,
-    load_manifest,
     mask_key,
 )
 from sb3_modec.version import __version__
@@ -72,38 +72,102 @@ class ExportReport:
     checked: int
 
 
-def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+def linear_arrays(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+    """A linear layer's (W (in, out), b (out,)): the ``x @ W + b`` convention of the graphs."""
     return layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy()
 
 
-def weight_layout(policy: MoDeCPolicy) -> WeightLayout:
-    """The actor's weights (``x @ W + b`` convention) and action bounds, by the names the graphs use."""
+def mlp_arrays(net: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`linear_arrays` of each linear layer of an MLP, input-major (its activations are ReLUs)."""
+    return [linear_arrays(layer) for layer in net if isinstance(layer, nn.Linear)]
+
+
+def check_box_actions(policy: BasePolicy) -> None:
+    """Only Box action spaces are exported (the action head unscales a tanh into the bounds)."""
     if not isinstance(policy.action_space, spaces.Box):
         raise ValueError(f"only Box action spaces can be exported, got {policy.action_space}")
-    net = policy.actor.base_net
+
+
+def actor_arrays(actor: MoDeCActor, action_space: spaces.Box) -> dict[str, np.ndarray]:
+    """
+    A soft-modular actor's weights (``x @ W + b`` convention) and the action bounds, by the names the templates use
+    (:func:`~sb3_modec.runtime.graphs.template_graph`), the module weights last (the big arrays).
+    """
+    net = actor.base_net
     if isinstance(net.output_layer, nn.Linear):
         raise ValueError("the runtime exports the actor's base net without an output layer (MoDeCActor's)")
     arrays: dict[str, np.ndarray] = {}
-    arrays["enc.w"], arrays["enc.b"] = _linear(net.state_encoder)
+    arrays["enc.w"], arrays["enc.b"] = linear_arrays(net.state_encoder)
     arrays["task.w"] = net.task_embedding.weight.detach().cpu().numpy().T
-    arrays["rh.w"], arrays["rh.b"] = _linear(net.routing_hidden)
+    arrays["rh.w"], arrays["rh.b"] = linear_arrays(net.routing_hidden)
     for layer, head in enumerate(net.routing_heads):
-        arrays[f"head{layer}.w"], arrays[f"head{layer}.b"] = _linear(head)
+        arrays[f"head{layer}.w"], arrays[f"head{layer}.b"] = linear_arrays(head)
     for layer, condition in enumerate(net.routing_conditions, start=1):
-        arrays[f"cond{layer}.w"], arrays[f"cond{layer}.b"] = _linear(condition)
-    arrays["mu.w"], arrays["mu.b"] = _linear(policy.actor.mu)
-    selector_layers = [layer for layer in policy.ms_selector.net if isinstance(layer, nn.Linear)]
-    for index, layer in enumerate(selector_layers):  # pi_ms, for the runtime's numpy selector
-        arrays[f"sel{index}.w"], arrays[f"sel{index}.b"] = _linear(layer)
-    arrays["low"] = np.asarray(policy.action_space.low, dtype=np.float32)
-    arrays["high"] = np.asarray(policy.action_space.high, dtype=np.float32)
-    for layer in range(net.num_layers):  # last: the big arrays
+        arrays[f"cond{layer}.w"], arrays[f"cond{layer}.b"] = linear_arrays(condition)
+    arrays["mu.w"], arrays["mu.b"] = linear_arrays(actor.mu)
+    arrays["low"] = np.asarray(action_space.low, dtype=np.float32)
+    arrays["high"] = np.asarray(action_space.high, dtype=np.float32)
+    for layer in range(net.num_layers):
         arrays[f"mod{layer}.w"] = net.module_weights[layer].detach().cpu().numpy()
         arrays[f"mod{layer}.b"] = net.module_biases[layer].detach().cpu().numpy()
-    return WeightLayout(arrays)
+    return arrays
 
 
-def sample_states(policy: MoDeCPolicy, num_states: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def weight_layout(policy: MoDeCPolicy) -> WeightLayout:
+    """The actor's weights and action bounds (:func:`actor_arrays`), and pi_ms's for the runtime's numpy selector."""
+    check_box_actions(policy)
+    arrays = actor_arrays(policy.actor, policy.action_space)  # type: ignore[arg-type]
+    modules = {name: arrays.pop(name) for name in list(arrays) if name.startswith("mod")}
+    for index, (weight, bias) in enumerate(mlp_arrays(policy.ms_selector.net)):
+        arrays[f"sel{index}.w"], arrays[f"sel{index}.b"] = weight, bias
+    return WeightLayout({**arrays, **modules})  # last: the big arrays
+
+
+def output_folder(folder: Union[str, Path]) -> Path:
+    """An export's folder, created; an existing runtime folder (of any method) is replaced, any other non-empty one
+    refused with a ``ValueError``."""
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        try:
+            read_manifest(folder)
+        except ValueError:
+            raise ValueError(f"{folder} exists and is not an exported runtime folder: refusing to overwrite it") from None
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def write_manifest(folder: Path, content: dict) -> None:
+    """Write an export's manifest (:mod:`sb3_modec.runtime.manifest`), with the versions that wrote it."""
+    exported_by = (
+        f"sb3_modec {__version__}, torch {th.__version__}, onnx {onnx.__version__}, onnxruntime {onnxruntime.__version__}"
+    )
+    write_json_file(folder / MANIFEST_FILE, MANIFEST_FORMAT, MANIFEST_VERSION, {**content, "exported_by": exported_by})
+
+
+def check_observations(
+    policy: BasePolicy, count: int, num_budgets: int, seed: int = 0, ks: Optional[Sequence[int]] = None
+) -> list[dict[str, np.ndarray]]:
+    """
+    Dict observations on which an export is compared with ``predict``: :func:`sample_states` and K uniform in 1..N.
+
+    :param policy: The exported policy
+    :param count: Number of observations
+    :param num_budgets: N, the largest module budget K
+    :param seed: Seed of the states and K
+    :param ks: K of each observation instead
+    """
+    states, tasks = sample_states(policy, count, seed + 1)
+    rng = np.random.default_rng(seed + 2)
+    ks = list(rng.integers(1, num_budgets + 1, size=count)) if ks is None else list(ks)
+    shape = policy.observation_space["observation"].shape  # type: ignore[index]
+    return [
+        {"observation": state.reshape(shape), "task": task, "budget": np.array([k, 0.0], np.float32)}
+        for state, task, k in zip(states, tasks, ks)
+    ]
+
+
+def sample_states(policy: BasePolicy, num_states: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """
     States for the mask collection when no env states are given: uniform within the observation space's finite
     bounds (standard normal where a bound is infinite), each with a random task one-hot.
@@ -159,21 +223,14 @@ def export_runtime(
     :param check: Random (observation, K) pairs on which the runtime is compared with ``predict`` (0: no check)
     :param seed: Seed of the sampled and the check observations
     """
-    folder = Path(folder)
-    if folder.exists() and any(folder.iterdir()):
-        try:
-            load_manifest(folder)
-        except ValueError:
-            raise ValueError(f"{folder} exists and is not an exported runtime folder: refusing to overwrite it") from None
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = output_folder(folder)
     net = policy.actor.base_net
     layout = weight_layout(policy)
     layout.write(str(folder / WEIGHTS_FILE))
     observation_dim = int(np.prod(policy.observation_space["observation"].shape))  # type: ignore[index]
     num_tasks = int(np.prod(policy.observation_space["task"].shape))  # type: ignore[index]
     action_dim = int(policy.action_space.shape[0])  # type: ignore[index]
-    layers = [_linear(layer) for layer in policy.ms_selector.net if isinstance(layer, nn.Linear)]
+    layers = mlp_arrays(policy.ms_selector.net)
     save_checked(selector_graph(layers, observation_dim, num_tasks), str(folder / SELECTOR_FILE))
     save_checked(generic_graph(layout, net.num_layers, observation_dim, num_tasks, action_dim), str(folder / GENERIC_NAME))
 
@@ -196,10 +253,8 @@ def export_runtime(
         else:
             onnx.save(model, str(folder / name))
         templates["".join(map(str, counts))] = name
-    write_json_file(
-        folder / MANIFEST_FILE,
-        MANIFEST_FORMAT,
-        MANIFEST_VERSION,
+    write_manifest(
+        folder,
         dict(
             num_layers=net.num_layers,
             num_modules=net.num_modules,
@@ -211,8 +266,6 @@ def export_runtime(
             weights={name: [offset, list(shape)] for name, (offset, shape) in layout.entries.items()},
             templates=templates,
             masks=masks,
-            exported_by=f"sb3_modec {__version__}, torch {th.__version__}, onnx {onnx.__version__}, "
-            f"onnxruntime {onnxruntime.__version__}",
         ),
     )
     max_error = float("nan")
@@ -233,10 +286,7 @@ def check_runtime(
     :param seed: Seed of the observations and K
     :param ks: K of each pair (default: uniform in 1..N)
     """
-    states, tasks = sample_states(policy, count, seed + 1)
-    rng = np.random.default_rng(seed + 2)
-    ks = list(rng.integers(1, policy.total_modules + 1, size=count)) if ks is None else list(ks)
-    shape = policy.observation_space["observation"].shape  # type: ignore[index]
+    observations = check_observations(policy, count, policy.total_modules, seed, ks)
     saved = (policy.selector, policy.fixed_mask, policy.device_adapter, policy.on_infeasible)
     policy.set_selector("ms")
     policy.set_device_adapter(None)
@@ -244,10 +294,9 @@ def check_runtime(
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a mask without a session runs the generic graph: checked as well
-            for state, task, k in zip(states, tasks, ks):
-                obs = {"observation": state.reshape(shape), "task": task, "budget": np.array([k, 0.0], np.float32)}
+            for obs in observations:
                 expected = policy.predict(obs, deterministic=True)[0]
-                errors.append(float(np.abs(runtime.act(state, task, int(k)) - expected).max()))
+                errors.append(float(np.abs(runtime.predict(obs) - expected).max()))
     finally:
         policy.set_selector(saved[0], saved[1] if saved[0] == "fixed" else None)
         policy.set_device_adapter(saved[2], saved[3])

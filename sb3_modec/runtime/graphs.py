@@ -137,7 +137,7 @@ class GraphBuilder:
         return model
 
 
-def _value(name: str, shape: Sequence[int | str], elem_type: int = TensorProto.FLOAT) -> onnx.ValueInfoProto:
+def value_info(name: str, shape: Sequence[int | str], elem_type: int = TensorProto.FLOAT) -> onnx.ValueInfoProto:
     return helper.make_tensor_value_info(name, elem_type, list(shape))
 
 
@@ -156,12 +156,15 @@ def selector_graph(layers: list[tuple[np.ndarray, np.ndarray]], observation_dim:
     builder.nodes.append(helper.make_node("Identity", [x], ["scores"]))
     builder.nodes.append(helper.make_node("TopK", ["scores", "k"], ["top_scores", "indices"], axis=-1, largest=1, sorted=1))
     inputs = [
-        _value("observation", ["batch", observation_dim]),
-        _value("task", ["batch", num_tasks]),
-        _value("k_fraction", ["batch", 1]),
-        _value("k", [1], TensorProto.INT64),
+        value_info("observation", ["batch", observation_dim]),
+        value_info("task", ["batch", num_tasks]),
+        value_info("k_fraction", ["batch", 1]),
+        value_info("k", [1], TensorProto.INT64),
     ]
-    outputs = [_value("scores", ["batch", int(layers[-1][0].shape[1])]), _value("indices", ["batch", "k"], TensorProto.INT64)]
+    outputs = [
+        value_info("scores", ["batch", int(layers[-1][0].shape[1])]),
+        value_info("indices", ["batch", "k"], TensorProto.INT64),
+    ]
     return builder.model(inputs, outputs, "pi_ms_top_k")
 
 
@@ -345,8 +348,8 @@ def template_graph(
             sources = routed
         else:
             sources = run_modules(layer, inputs)
-    inputs = [_value("observation", [1, observation_dim]), _value("task", [1, num_tasks])]
-    return builder.model(inputs, [_value("action", [1, action_dim])], "actor_" + "".join(map(str, counts)))
+    inputs = [value_info("observation", [1, observation_dim]), value_info("task", [1, num_tasks])]
+    return builder.model(inputs, [value_info("action", [1, action_dim])], "actor_" + "".join(map(str, counts)))
 
 
 def _stack(builder: GraphBuilder, sources: str | list[str]) -> str:
@@ -398,11 +401,11 @@ def generic_graph(
     )
     _head(builder, latent)
     inputs = [
-        _value("observation", ["batch", observation_dim]),
-        _value("task", ["batch", num_tasks]),
-        _value("mask", [num_layers * m]),
+        value_info("observation", ["batch", observation_dim]),
+        value_info("task", ["batch", num_tasks]),
+        value_info("mask", [num_layers * m]),
     ]
-    return builder.model(inputs, [_value("action", ["batch", action_dim])], "actor_any_mask")
+    return builder.model(inputs, [value_info("action", ["batch", action_dim])], "actor_any_mask")
 
 
 def save_checked(model: onnx.ModelProto, path: str) -> None:

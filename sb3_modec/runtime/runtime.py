@@ -29,7 +29,7 @@ Design, and the measurement behind it (numbers in ``docs/results/latency_vs_k.md
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Union
 
@@ -327,10 +327,3 @@ class ModularRuntime(StepRuntime):
             f"ModularRuntime({str(self.folder)!r}, {self.num_layers} x {self.num_modules} modules, "
             f"{self.prepared} mask sessions, threads={self.threads})"
         )
-
-
-def load_runtime(
-    folder: Union[str, Path], threads: int = 1, masks: Union[Sequence[np.ndarray], None] = None
-) -> ModularRuntime:
-    """Shorthand for :class:`ModularRuntime` (see there)."""
-    return ModularRuntime(folder, threads=threads, masks=masks)

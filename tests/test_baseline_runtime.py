@@ -1,0 +1,93 @@
+"""The baselines' deployment runtimes: the exported folders, actions equal to predict, the choice equal to the policy's."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip install -e .[runtime]")
+pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
+
+from budgeted_helpers import SMALL_POLICY
+
+from sb3_modec import make_modec_env
+from sb3_modec.baselines import RLAA, DSNet
+from sb3_modec.runtime import BudgetedRuntime, ModularRuntime, load_runtime
+from sb3_modec.runtime.baseline_export import export_baseline
+
+ENV_ID = "sb3_modec/ToyReach-v0"
+
+
+def env_observations(n: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Env states of random-action rollouts, each with a random module budget K in 1..16."""
+    env = make_modec_env(ENV_ID)
+    rng = np.random.default_rng(seed)
+    observations = []
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n):
+        observations.append({**obs, "budget": np.array([rng.integers(1, 17), 0.0], dtype=np.float32)})
+        obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2))
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return observations
+
+
+@pytest.fixture(scope="module", params=[DSNet, RLAA], ids=["dsnet", "rlaa"])
+def budgeted(request, tmp_path_factory):
+    """An untrained one-model baseline and its export (the runtime must reproduce predict whatever the weights)."""
+    model = request.param("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0)
+    folder = tmp_path_factory.mktemp("export") / "runtime"
+    report = export_baseline(model.policy, folder, check=16)
+    assert report.graphs == 1 + model.policy.num_configurations and report.max_error < 1e-5
+    return model, folder
+
+
+def test_budgeted_runtime_matches_predict_and_the_gate(budgeted):
+    model, folder = budgeted
+    runtime = load_runtime(folder)
+    assert isinstance(runtime, BudgetedRuntime) and runtime.num_configurations == model.policy.num_configurations
+    errors, chosen = [], set()
+    for obs in env_observations(64):
+        index = runtime.choose(obs["observation"], obs["task"], int(obs["budget"][0]))
+        assert index == model.policy.configuration(obs)
+        chosen.add(index)
+        errors.append(np.abs(runtime.predict(obs) - model.predict(obs, deterministic=True)[0]).max())
+    assert max(errors) < 1e-5
+    assert len(chosen) > 1  # the budget changes what runs
+    obs = env_observations(1)[0]
+    for index in range(runtime.num_configurations):  # each configuration's graph is that configuration's pass
+        model.policy.set_selector("fixed", index)
+        expected = model.predict(obs, deterministic=True)[0]
+        np.testing.assert_allclose(runtime.run_configuration(obs["observation"], obs["task"], index), expected, atol=1e-5)
+    model.policy.set_selector("gate")
+
+
+def test_budgeted_runtime_bad_input(budgeted, tmp_path):
+    _, folder = budgeted
+    runtime = BudgetedRuntime(folder)
+    obs = env_observations(1)[0]
+    with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
+        runtime.act(obs["observation"], obs["task"], 17)
+    with pytest.raises(ValueError, match="configuration index"):
+        runtime.run_configuration(obs["observation"], obs["task"], runtime.num_configurations)
+    with pytest.raises(ValueError, match="expected one observation"):
+        runtime.act(np.zeros(3), obs["task"], 4)
+    with pytest.raises(ValueError, match=r"export of a (dsnet|rlaa) model"):
+        ModularRuntime(folder)
+    (folder / "gate.onnx").rename(tmp_path / "gate.onnx")
+    try:
+        with pytest.raises(ValueError, match="missing"):
+            BudgetedRuntime(folder)
+    finally:
+        (tmp_path / "gate.onnx").rename(folder / "gate.onnx")
+
+
+def test_budgeted_runtime_unscales_into_the_action_bounds(tmp_path):
+    """Bounds other than [-1, 1]: the graphs' action head unscales tanh(mean) as SB3's predict does."""
+    low, high = np.array([-2.0, 0.5], np.float32), np.array([3.0, 1.5], np.float32)
+    env = gym.wrappers.RescaleAction(make_modec_env(ENV_ID), low, high)
+    model = DSNet("MultiInputPolicy", env, policy_kwargs=SMALL_POLICY, seed=0)
+    runtime = load_runtime(export_baseline(model.policy, tmp_path / "scaled", check=0).folder)
+    for obs in env_observations(16):
+        action = runtime.predict(obs)
+        np.testing.assert_allclose(action, model.predict(obs, deterministic=True)[0], atol=1e-5)
+        assert np.all(action >= low) and np.all(action <= high)
