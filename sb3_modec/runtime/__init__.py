@@ -12,6 +12,15 @@ Importing this package imports neither torch, gymnasium nor Stable-Baselines3, s
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.budgeted import BudgetedRuntime
 from sb3_modec.runtime.load import load_runtime
-from sb3_modec.runtime.runtime import ModularRuntime, load_manifest, mask_key
+from sb3_modec.runtime.masked_actor import MaskedActorRuntime, mask_key
+from sb3_modec.runtime.runtime import ModularRuntime, load_manifest
 
-__all__ = ["BudgetedRuntime", "ModularRuntime", "StepRuntime", "load_manifest", "load_runtime", "mask_key"]
+__all__ = [
+    "BudgetedRuntime",
+    "MaskedActorRuntime",
+    "ModularRuntime",
+    "StepRuntime",
+    "load_manifest",
+    "load_runtime",
+    "mask_key",
+]

@@ -40,11 +40,8 @@ from sb3_modec.runtime.graphs import (
     template_name,
 )
 from sb3_modec.runtime.manifest import MANIFEST_FILE, MANIFEST_FORMAT, MANIFEST_VERSION, read_manifest
-from sb3_modec.runtime.runtime import (
-    SELECTOR_FILE,
-    ModularRuntime,
-    mask_key,
-)
+from sb3_modec.runtime.masked_actor import mask_key
+from sb3_modec.runtime.runtime import SELECTOR_FILE, ModularRuntime
 from sb3_modec.version import __version__
 
 #: Default number of states on which the masks pi_ms picks are collected (for every K)

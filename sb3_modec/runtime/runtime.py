@@ -28,7 +28,6 @@ Design, and the measurement behind it (numbers in ``docs/results/latency_vs_k.md
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Union
@@ -36,20 +35,10 @@ from typing import Union
 import numpy as np
 import onnxruntime as ort
 
-from sb3_modec.runtime.base import StepRuntime
-from sb3_modec.runtime.manifest import check_contents, read_manifest
-from sb3_modec.runtime.sessions import BoundSession, session_options
+from sb3_modec.runtime.manifest import read_manifest
+from sb3_modec.runtime.masked_actor import MaskedActorRuntime, check_actor_folder
 
-#: The graph files the runtime opens, relative to the folder (the templates are listed in the manifest)
 SELECTOR_FILE = "selector.onnx"
-GENERIC_FILE = "generic.onnx"
-WEIGHTS_FILE = "weights.bin"
-REQUIRED_KEYS = ("num_layers", "num_modules", "observation_dim", "num_tasks", "action_dim", "weights", "templates", "masks")
-
-
-def mask_key(mask: np.ndarray) -> str:
-    """A mask as a string of 0 / 1 (module j of layer l at position l * M + j), as the manifest lists masks."""
-    return "".join("1" if bit else "0" for bit in (np.asarray(mask).reshape(-1) > 0.5))
 
 
 def load_manifest(folder: Union[str, Path]) -> dict:
@@ -58,20 +47,12 @@ def load_manifest(folder: Union[str, Path]) -> dict:
 
     :param folder: The folder written by ``python -m sb3_modec export``
     """
-    folder = Path(folder)
     manifest = read_manifest(folder, ("modec",))
-    templates = list(manifest.get("templates", {}).values())
-    check_contents(folder, manifest, REQUIRED_KEYS, [SELECTOR_FILE, GENERIC_FILE, WEIGHTS_FILE, *templates])
-    expected = sum(4 * int(np.prod(shape)) for _, shape in manifest["weights"].values())
-    actual = (folder / WEIGHTS_FILE).stat().st_size
-    if actual != expected:
-        raise ValueError(
-            f"{folder / WEIGHTS_FILE}: {actual} bytes, the manifest's weights need {expected} (corrupt or foreign)"
-        )
+    check_actor_folder(folder, manifest, [SELECTOR_FILE])
     return manifest
 
 
-class ModularRuntime(StepRuntime):
+class ModularRuntime(MaskedActorRuntime):
     """
     Batch-1 deployed pass of an exported MoDeC policy: pi_ms's top-K mask, then only the selected modules.
 
@@ -99,27 +80,11 @@ class ModularRuntime(StepRuntime):
         if selector not in ("numpy", "onnx"):
             raise ValueError(f"selector must be 'numpy' or 'onnx', got {selector!r}")
         self.selector = selector
-        self.prepack = prepack
-        if max_sessions < 0:
-            raise ValueError(f"max_sessions must be >= 0, got {max_sessions}")
-        super().__init__(folder, load_manifest(folder), threads)
-        self.max_sessions = max_sessions
-        self.num_layers = int(self.manifest["num_layers"])
-        self.num_modules = int(self.manifest["num_modules"])
-        self.total_modules = self.num_layers * self.num_modules
-        flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
-        self._arrays: dict[str, np.ndarray] = {}
-        for name, (offset, shape) in self.manifest["weights"].items():
-            size = int(np.prod(shape))
-            self._arrays[name] = flat[offset // 4 : offset // 4 + size].reshape(shape)
-        self._shared = {
-            name: ort.OrtValue.ortvalue_from_numpy(array)
-            for name, array in self._arrays.items()
-            if not name.startswith(("mod", "sel"))
-        }
-        count = sum(1 for name in self._arrays if name.startswith("sel") and name.endswith(".w"))
+        manifest = load_manifest(folder)
+        count = sum(1 for name in manifest["weights"] if name.startswith("sel") and name.endswith(".w"))
         if count == 0:
-            raise ValueError(f"{self.folder}: the weights hold no selector layers (sel0.w ...)")
+            raise ValueError(f"{folder}: the weights hold no selector layers (sel0.w ...)")
+        super().__init__(folder, manifest, threads, masks, max_sessions, prepack)
         # The numpy selector's buffers: each layer's input ends with a 1 that multiplies the bias row of its
         # weights (W stacked on b), so a layer is one np.dot, then the ReLU, in place
         self._selector_weights = [
@@ -127,113 +92,13 @@ class ModularRuntime(StepRuntime):
         ]
         self._selector_input = np.ones(self.observation_dim + self.num_tasks + 2, np.float32)
         self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight in self._selector_weights]
-        # the session of each (N,) bool mask, by the mask's bytes, bound to the buffers
-        self._sessions: dict[bytes, BoundSession] = {}
         self._selector = ort.InferenceSession(
             str(self.folder / SELECTOR_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
-        self._generic = ort.InferenceSession(
-            str(self.folder / GENERIC_FILE), self._options(), providers=["CPUExecutionProvider"]
-        )
-        #: Calls that found no session for their mask and ran the generic graph; the masks they had
-        self.misses = 0
-        self.missed_masks: set[str] = set()
-        self.calls = 0
-        self._warned = False
-        self._warm_generic()
-        self.prepare(self.manifest["masks"] if masks is None else masks)
-
-    def _options(self) -> ort.SessionOptions:
-        # Shared weights: by default no per-session packed copy of each Gemm's weights
-        return session_options(self.threads, self.prepack)
-
-    def _warm_generic(self) -> None:
         observation = np.zeros((1, self.observation_dim), np.float32)
         task = np.zeros((1, self.num_tasks), np.float32)
-        self._generic.run(None, {"observation": observation, "task": task, "mask": np.ones(self.total_modules, np.float32)})
         feed = {"observation": observation, "task": task, "k_fraction": np.ones((1, 1), np.float32)}
         self._selector.run(None, {**feed, "k": np.array([self.total_modules], np.int64)})
-
-    def check_mask(self, mask: np.ndarray) -> np.ndarray:
-        """A mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module."""
-        mask = np.asarray(mask)
-        if mask.shape != (self.total_modules,):
-            raise ValueError(f"a module mask must have shape ({self.total_modules},), got {mask.shape}")
-        if mask.dtype == bool:  # the deployed pass's own masks: no value check needed
-            if not mask.any():
-                raise ValueError("the module mask selects no module: K must be at least 1")
-            return mask
-        if not np.all((mask == 0) | (mask == 1)):
-            raise ValueError("module mask entries must be 0 or 1")
-        if not mask.any():
-            raise ValueError("the module mask selects no module: K must be at least 1")
-        return mask.astype(bool)
-
-    @property
-    def prepared(self) -> int:
-        """Number of masks with a specialised session."""
-        return len(self._sessions)
-
-    def has_session(self, mask: np.ndarray) -> bool:
-        """Whether a mask runs on its specialised session (else on the generic graph)."""
-        return self._key(self.check_mask(mask)) in self._sessions
-
-    def has_template(self, mask: np.ndarray) -> bool:
-        """Whether the export has the template of this mask's per-layer module counts (so it can get a session)."""
-        return self._pattern(self.check_mask(mask)) in self.manifest["templates"]
-
-    def _pattern(self, mask: np.ndarray) -> str:
-        return "".join(str(int(count)) for count in mask.reshape(self.num_layers, self.num_modules).sum(axis=1))
-
-    def prepare(self, masks: Iterable[Union[np.ndarray, str]], skip_missing: bool = False) -> int:
-        """
-        Build (and run once) the specialised session of each mask that has none yet.
-
-        :param masks: (N,) 0/1 masks, or their :func:`mask_key` strings
-        :param skip_missing: Skip a mask whose count pattern has no template in the export (else a ``ValueError``)
-        :return: the number of sessions built
-        """
-        built = 0
-        for mask in masks:
-            if isinstance(mask, str):
-                mask = np.array([bit == "1" for bit in mask])
-            mask = self.check_mask(mask)
-            key = self._key(mask)
-            if key in self._sessions or (skip_missing and not self.has_template(mask)):
-                continue
-            if len(self._sessions) >= self.max_sessions:
-                raise ValueError(f"the runtime holds max_sessions={self.max_sessions} mask sessions already")
-            self._sessions[key] = self._specialise(mask)
-            built += 1
-        return built
-
-    def _specialise(self, mask: np.ndarray) -> BoundSession:
-        """The session of one mask: its count pattern's template with the slots bound to the selected modules."""
-        layer_mask = mask.reshape(self.num_layers, self.num_modules)
-        pattern = self._pattern(mask)
-        if pattern not in self.manifest["templates"]:
-            raise ValueError(f"the export has no template for the per-layer module counts {pattern}")
-        options = self._options()
-        for name, value in self._shared.items():
-            options.add_initializer(name, value)
-        previous: Union[np.ndarray, None] = None  # active modules of the previous layer when it is partial
-        for layer in range(self.num_layers):
-            selected = np.flatnonzero(layer_mask[layer])
-            for slot, module in enumerate(selected):
-                options.add_initializer(f"l{layer}.slot{slot}.w", self._value(self._arrays[f"mod{layer}.w"][module]))
-                options.add_initializer(f"l{layer}.slot{slot}.b", self._value(self._arrays[f"mod{layer}.b"][module]))
-            # Routing indices; a template reads only those its pattern needs (ONNX Runtime ignores the others)
-            if layer > 0 and 0 < len(selected) < self.num_modules:
-                options.add_initializer(f"l{layer}.rows", self._value(selected.astype(np.int64)))
-            if layer > 0 and previous is not None:
-                rows = selected if len(selected) > 0 else np.arange(self.num_modules)
-                pairs = np.stack(np.meshgrid(rows, previous, indexing="ij"), axis=-1).astype(np.int64)
-                options.add_initializer(f"l{layer}.pairs", self._value(pairs))
-            previous = selected if 0 < len(selected) < self.num_modules else None
-        if previous is not None:
-            options.add_initializer("final.cols", self._value(previous.astype(np.int64)))
-        path = self.folder / self.manifest["templates"][pattern]
-        return BoundSession(path, options, self._inputs_bound, self._action_bound)
 
     def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """
@@ -273,37 +138,6 @@ class ModularRuntime(StepRuntime):
         mask[indices] = True
         return mask
 
-    @staticmethod
-    def _key(mask: np.ndarray) -> bytes:
-        return mask.tobytes()
-
-    def run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """
-        The actor on one mask: its specialised session, or the generic graph (counted in :attr:`misses`).
-
-        :return: the deterministic action in the env's bounds, shape (action_dim,)
-        """
-        observation, task = self._inputs(observation, task)
-        return self._run_actor(observation, task, self.check_mask(mask))
-
-    def _run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        self.calls += 1
-        bound = self._sessions.get(self._key(mask))
-        if bound is not None:
-            self._write_inputs(observation, task)
-            bound.run()
-            return self._action_buffer[0].copy()
-        self.misses += 1
-        self.missed_masks.add(mask_key(mask))
-        if not self._warned:
-            self._warned = True
-            warnings.warn(
-                f"ModularRuntime: mask {mask_key(mask)} has no specialised session; it runs the generic (dense) graph, "
-                "as slow as the full net. Add sessions with prepare() (see .missed_masks)",
-                stacklevel=3,
-            )
-        return self._generic.run(None, {"observation": observation, "task": task, "mask": mask.astype(np.float32)})[0][0]
-
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """
         The deployed pass: pi_ms's top-K mask, then the actor with only those modules.
@@ -316,11 +150,6 @@ class ModularRuntime(StepRuntime):
         """
         observation, task = self._inputs(observation, task)
         return self._run_actor(observation, task, self._select(observation, task, k))
-
-    def full_action(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
-        """The full net's deployed pass (every module, no selector), on its own specialised session."""
-        observation, task = self._inputs(observation, task)
-        return self._run_actor(observation, task, np.ones(self.total_modules, dtype=bool))
 
     def __repr__(self) -> str:
         return (

@@ -1,0 +1,236 @@
+"""
+The soft-modular actor on one mask, on ONNX Runtime: the sessions MoDeC's and D2NN's runtimes share (numpy + onnxruntime).
+
+The exported folder holds the actor's weights once (``weights.bin``), one small *template* graph per per-layer count
+pattern whose module weights are external, and the generic graph (the dense masked pass, for any mask), see
+:mod:`sb3_modec.runtime.graphs`. A mask's session is its pattern's template with each slot bound to a selected
+module's weights (``SessionOptions.add_initializer``: one shared copy of the weights for every session, none copied
+at run time), built and run when it is prepared, so that its first call during an episode does not stall. Sessions
+are built when the runtime loads for the masks the export saw the method pick (or any masks given); a mask without
+one runs the generic graph, as slow as the full net, counted in :attr:`MaskedActorRuntime.misses` and warned about
+once. Why one session per mask: see :mod:`sb3_modec.runtime.runtime`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+import onnxruntime as ort
+
+from sb3_modec.runtime.base import StepRuntime
+from sb3_modec.runtime.manifest import check_contents
+from sb3_modec.runtime.sessions import BoundSession, session_options
+
+GENERIC_FILE = "generic.onnx"
+WEIGHTS_FILE = "weights.bin"
+#: What the actor's part of a manifest holds
+ACTOR_KEYS = ("num_layers", "num_modules", "observation_dim", "num_tasks", "action_dim", "weights", "templates", "masks")
+
+
+def mask_key(mask: np.ndarray) -> str:
+    """A mask as a string of 0 / 1 (module j of layer l at position l * M + j), as the manifest lists masks."""
+    return "".join("1" if bit else "0" for bit in (np.asarray(mask).reshape(-1) > 0.5))
+
+
+def check_actor_folder(folder: Union[str, Path], manifest: dict, files: Sequence[str] = ()) -> None:
+    """
+    A ``ValueError`` where a masked actor's folder lacks a manifest key or a file, or its weights file has the wrong size.
+
+    :param folder: The folder
+    :param manifest: Its manifest
+    :param files: The method's own files beside the actor's
+    """
+    folder = Path(folder)
+    templates = list(manifest.get("templates", {}).values())
+    check_contents(folder, manifest, ACTOR_KEYS, [*files, GENERIC_FILE, WEIGHTS_FILE, *templates])
+    expected = sum(4 * int(np.prod(shape)) for _, shape in manifest["weights"].values())
+    actual = (folder / WEIGHTS_FILE).stat().st_size
+    if actual != expected:
+        raise ValueError(
+            f"{folder / WEIGHTS_FILE}: {actual} bytes, the manifest's weights need {expected} (corrupt or foreign)"
+        )
+
+
+class MaskedActorRuntime(StepRuntime):
+    """
+    The soft-modular actor of an exported folder on any mask: the mask's specialised session, or the generic graph.
+
+    Subclasses read and check the manifest (:func:`check_actor_folder`) and choose the mask (:meth:`act`).
+
+    :param folder: The exported folder
+    :param manifest: Its manifest
+    :param threads: ONNX Runtime intra-op threads (1: the deployment setting, and the fastest at batch 1)
+    :param masks: Masks to build sessions for when loading: ``None`` (default) the masks the manifest lists (those
+        the export saw the method pick), or an iterable of (N,) 0/1 masks (``[]``: none, every call runs the generic
+        graph until :meth:`prepare`)
+    :param max_sessions: At most this many mask sessions are held; :meth:`prepare` beyond it raises a ``ValueError``
+    :param prepack: Let ONNX Runtime pack each session's ``Gemm`` weights into its own layout: faster wide modules,
+        but one packed copy of its selected modules' weights per session (off by default: one shared copy for all)
+    """
+
+    def __init__(
+        self,
+        folder: Union[str, Path],
+        manifest: dict,
+        threads: int = 1,
+        masks: Union[Iterable[np.ndarray], None] = None,
+        max_sessions: int = 4096,
+        prepack: bool = False,
+    ) -> None:
+        if max_sessions < 0:
+            raise ValueError(f"max_sessions must be >= 0, got {max_sessions}")
+        super().__init__(folder, manifest, threads)
+        self.prepack = prepack
+        self.max_sessions = max_sessions
+        self.num_layers = int(self.manifest["num_layers"])
+        self.num_modules = int(self.manifest["num_modules"])
+        self.total_modules = self.num_layers * self.num_modules
+        flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
+        self._arrays: dict[str, np.ndarray] = {}
+        for name, (offset, shape) in self.manifest["weights"].items():
+            size = int(np.prod(shape))
+            self._arrays[name] = flat[offset // 4 : offset // 4 + size].reshape(shape)
+        self._shared = {  # the initializers every template reads (the modules are bound per slot; sel*: MoDeC's pi_ms)
+            name: ort.OrtValue.ortvalue_from_numpy(array)
+            for name, array in self._arrays.items()
+            if not name.startswith(("mod", "sel"))
+        }
+        # the session of each (N,) bool mask, by the mask's bytes, bound to the buffers
+        self._sessions: dict[bytes, BoundSession] = {}
+        self._generic = ort.InferenceSession(
+            str(self.folder / GENERIC_FILE), self._options(), providers=["CPUExecutionProvider"]
+        )
+        #: Calls that found no session for their mask and ran the generic graph; the masks they had
+        self.misses = 0
+        self.missed_masks: set[str] = set()
+        self.calls = 0
+        self._warned = False
+        observation = np.zeros((1, self.observation_dim), np.float32)
+        task = np.zeros((1, self.num_tasks), np.float32)
+        self._generic.run(None, {"observation": observation, "task": task, "mask": np.ones(self.total_modules, np.float32)})
+        self.prepare(self.manifest["masks"] if masks is None else masks)
+
+    def _options(self) -> ort.SessionOptions:
+        # Shared weights: by default no per-session packed copy of each Gemm's weights
+        return session_options(self.threads, self.prepack)
+
+    def check_mask(self, mask: np.ndarray) -> np.ndarray:
+        """A mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module."""
+        mask = np.asarray(mask)
+        if mask.shape != (self.total_modules,):
+            raise ValueError(f"a module mask must have shape ({self.total_modules},), got {mask.shape}")
+        if mask.dtype == bool:  # the deployed pass's own masks: no value check needed
+            if not mask.any():
+                raise ValueError("the module mask selects no module: K must be at least 1")
+            return mask
+        if not np.all((mask == 0) | (mask == 1)):
+            raise ValueError("module mask entries must be 0 or 1")
+        if not mask.any():
+            raise ValueError("the module mask selects no module: K must be at least 1")
+        return mask.astype(bool)
+
+    @property
+    def prepared(self) -> int:
+        """Number of masks with a specialised session."""
+        return len(self._sessions)
+
+    def has_session(self, mask: np.ndarray) -> bool:
+        """Whether a mask runs on its specialised session (else on the generic graph)."""
+        return self._key(self.check_mask(mask)) in self._sessions
+
+    def has_template(self, mask: np.ndarray) -> bool:
+        """Whether the export has the template of this mask's per-layer module counts (so it can get a session)."""
+        return self._pattern(self.check_mask(mask)) in self.manifest["templates"]
+
+    def _pattern(self, mask: np.ndarray) -> str:
+        return "".join(str(int(count)) for count in mask.reshape(self.num_layers, self.num_modules).sum(axis=1))
+
+    def prepare(self, masks: Iterable[Union[np.ndarray, str]], skip_missing: bool = False) -> int:
+        """
+        Build (and run once) the specialised session of each mask that has none yet.
+
+        :param masks: (N,) 0/1 masks, or their :func:`mask_key` strings
+        :param skip_missing: Skip a mask whose count pattern has no template in the export (else a ``ValueError``)
+        :return: the number of sessions built
+        """
+        built = 0
+        for mask in masks:
+            if isinstance(mask, str):
+                mask = np.array([bit == "1" for bit in mask])
+            mask = self.check_mask(mask)
+            key = self._key(mask)
+            if key in self._sessions or (skip_missing and not self.has_template(mask)):
+                continue
+            if len(self._sessions) >= self.max_sessions:
+                raise ValueError(f"the runtime holds max_sessions={self.max_sessions} mask sessions already")
+            self._sessions[key] = self._specialise(mask)
+            built += 1
+        return built
+
+    def _specialise(self, mask: np.ndarray) -> BoundSession:
+        """The session of one mask: its count pattern's template with the slots bound to the selected modules."""
+        layer_mask = mask.reshape(self.num_layers, self.num_modules)
+        pattern = self._pattern(mask)
+        if pattern not in self.manifest["templates"]:
+            raise ValueError(f"the export has no template for the per-layer module counts {pattern}")
+        options = self._options()
+        for name, value in self._shared.items():
+            options.add_initializer(name, value)
+        previous: Union[np.ndarray, None] = None  # active modules of the previous layer when it is partial
+        for layer in range(self.num_layers):
+            selected = np.flatnonzero(layer_mask[layer])
+            for slot, module in enumerate(selected):
+                options.add_initializer(f"l{layer}.slot{slot}.w", self._value(self._arrays[f"mod{layer}.w"][module]))
+                options.add_initializer(f"l{layer}.slot{slot}.b", self._value(self._arrays[f"mod{layer}.b"][module]))
+            # Routing indices; a template reads only those its pattern needs (ONNX Runtime ignores the others)
+            if layer > 0 and 0 < len(selected) < self.num_modules:
+                options.add_initializer(f"l{layer}.rows", self._value(selected.astype(np.int64)))
+            if layer > 0 and previous is not None:
+                rows = selected if len(selected) > 0 else np.arange(self.num_modules)
+                pairs = np.stack(np.meshgrid(rows, previous, indexing="ij"), axis=-1).astype(np.int64)
+                options.add_initializer(f"l{layer}.pairs", self._value(pairs))
+            previous = selected if 0 < len(selected) < self.num_modules else None
+        if previous is not None:
+            options.add_initializer("final.cols", self._value(previous.astype(np.int64)))
+        path = self.folder / self.manifest["templates"][pattern]
+        return BoundSession(path, options, self._inputs_bound, self._action_bound)
+
+    @staticmethod
+    def _key(mask: np.ndarray) -> bytes:
+        return mask.tobytes()
+
+    def run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """
+        The actor on one mask: its specialised session, or the generic graph (counted in :attr:`misses`).
+
+        :return: the deterministic action in the env's bounds, shape (action_dim,)
+        """
+        observation, task = self._inputs(observation, task)
+        return self._run_actor(observation, task, self.check_mask(mask))
+
+    def _run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        bound = self._sessions.get(self._key(mask))
+        if bound is not None:
+            self._write_inputs(observation, task)
+            bound.run()
+            return self._action_buffer[0].copy()
+        self.misses += 1
+        self.missed_masks.add(mask_key(mask))
+        if not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"{type(self).__name__}: mask {mask_key(mask)} has no specialised session; it runs the generic (dense) graph, "
+                "as slow as the full net. Add sessions with prepare() (see .missed_masks)",
+                stacklevel=3,
+            )
+        return self._generic.run(None, {"observation": observation, "task": task, "mask": mask.astype(np.float32)})[0][0]
+
+    def full_action(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
+        """The full net's deployed pass (every module, no selector), on its own specialised session."""
+        observation, task = self._inputs(observation, task)
+        return self._run_actor(observation, task, np.ones(self.total_modules, dtype=bool))
