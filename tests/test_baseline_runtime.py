@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip install -e .[runtime]")
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
@@ -10,11 +11,12 @@ pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[e
 from budgeted_helpers import SMALL_POLICY
 
 from sb3_modec import make_modec_env
-from sb3_modec.baselines import RLAA, DSNet
-from sb3_modec.runtime import BudgetedRuntime, ModularRuntime, load_runtime
+from sb3_modec.baselines import D2NN, RLAA, DSNet
+from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
 
 ENV_ID = "sb3_modec/ToyReach-v0"
+D2NN_POLICY = dict(module_width=16, routing_width=16, net_arch=[32, 32])
 
 
 def env_observations(n: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -91,3 +93,54 @@ def test_budgeted_runtime_unscales_into_the_action_bounds(tmp_path):
         action = runtime.predict(obs)
         np.testing.assert_allclose(action, model.predict(obs, deterministic=True)[0], atol=1e-5)
         assert np.all(action >= low) and np.all(action <= high)
+
+
+def env_states(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (states, task one-hots) of :func:`env_observations`, as an export collects configurations on them."""
+    observations = env_observations(n)
+    return tuple(
+        np.stack([np.asarray(obs[key], np.float32).reshape(-1) for obs in observations]) for key in ("observation", "task")
+    )
+
+
+@pytest.fixture(scope="module")
+def d2nn(tmp_path_factory):
+    """An untrained D2NN (target 8) whose control nodes keep about half of the modules, and its export."""
+    model = D2NN("MultiInputPolicy", make_modec_env(ENV_ID), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0)
+    folder = tmp_path_factory.mktemp("export") / "d2nn"
+    report = export_baseline(model.policy, folder, states=env_states(64), check=16)
+    assert report.method == "d2nn" and report.max_error < 1e-5
+    return model, folder
+
+
+def test_d2nn_runtime_matches_predict_and_the_control_nodes(d2nn):
+    model, folder = d2nn
+    runtime = load_runtime(folder)
+    assert isinstance(runtime, D2NNRuntime) and runtime.target_budget == 8
+    errors, masks = [], set()
+    for obs in env_observations(64):
+        mask = runtime.choose(obs["observation"], obs["task"])
+        np.testing.assert_array_equal(mask, model.policy.configuration(obs).numpy() > 0.5)
+        masks.add(mask.tobytes())
+        errors.append(np.abs(runtime.predict(obs) - model.predict(obs, deterministic=True)[0]).max())
+    assert max(errors) < 1e-5
+    assert len(masks) > 1 and runtime.misses == 0  # the masks differ by state; the export saw these states
+    with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
+        runtime.act(obs["observation"], obs["task"], 0)
+
+
+def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
+    """Every logit <= 0: the runtime keeps the largest, as the policy does."""
+    model, _ = d2nn
+    last = model.policy.control_nodes.net[-1]
+    saved = last.bias.detach().clone()
+    try:
+        with th.no_grad():
+            last.bias.fill_(-100.0)
+        runtime = load_runtime(export_baseline(model.policy, tmp_path / "none", states=env_states(8), check=0).folder)
+        for obs in env_observations(8):
+            assert runtime.choose(obs["observation"], obs["task"]).sum() == 1
+            np.testing.assert_allclose(runtime.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
+    finally:
+        with th.no_grad():
+            last.bias.copy_(saved)

@@ -195,6 +195,64 @@ def selected_masks(policy: MoDeCPolicy, states: np.ndarray, tasks: np.ndarray) -
     return counter
 
 
+def write_masked_actor(
+    policy: BasePolicy,
+    folder: Path,
+    layout: WeightLayout,
+    frequent: Counter,
+    max_masks: int = 256,
+    max_templates: int = MAX_TEMPLATES,
+) -> dict:
+    """
+    Write a soft-modular actor's part of an export (MoDeC's, D2NN's): the weights file, the generic graph and the
+    count-pattern templates, and return the manifest's entries for it.
+
+    :param policy: The policy, its actor a :class:`~sb3_modec.modec.policies.MoDeCActor`
+    :param folder: The export's folder
+    :param layout: Its weights (:func:`actor_arrays`, and what else the method's runtime reads)
+    :param frequent: How often the method picks each mask (by :func:`mask_key`); the full mask is added
+    :param max_masks: At most this many masks (the most frequent) are listed for sessions at load (each takes
+        ONNX Runtime some milliseconds to build when the runtime loads)
+    :param max_templates: Templates for every count pattern if there are at most this many, else only for the
+        listed masks' patterns (a mask of another pattern then always runs the generic graph)
+    """
+    net = policy.actor.base_net  # type: ignore[attr-defined]
+    layout.write(str(folder / WEIGHTS_FILE))
+    observation_dim = int(np.prod(policy.observation_space["observation"].shape))  # type: ignore[index]
+    num_tasks = int(np.prod(policy.observation_space["task"].shape))  # type: ignore[index]
+    action_dim = int(policy.action_space.shape[0])  # type: ignore[index]
+    save_checked(generic_graph(layout, net.num_layers, observation_dim, num_tasks, action_dim), str(folder / GENERIC_NAME))
+    frequent = Counter(frequent)
+    frequent[mask_key(np.ones(net.num_layers * net.num_modules))] += 1  # the full net's pass
+    masks = [key for key, _ in frequent.most_common(max_masks)]
+    patterns = list(count_patterns(net.num_layers, net.num_modules))
+    if len(patterns) > max_templates:
+        patterns = sorted(
+            {tuple(int(c) for c in np.array(list(key), int).reshape(net.num_layers, -1).sum(1)) for key in masks}
+        )
+    templates = {}
+    for counts in patterns:
+        name = template_name(counts)
+        model = template_graph(layout, counts, observation_dim, num_tasks, action_dim)
+        if counts == patterns[-1]:  # the checker reads the weights file for each graph: one template is checked
+            save_checked(model, str(folder / name))
+        else:
+            onnx.save(model, str(folder / name))
+        templates["".join(map(str, counts))] = name
+    return dict(
+        num_layers=net.num_layers,
+        num_modules=net.num_modules,
+        module_width=net.module_width,
+        observation_dim=observation_dim,
+        observation_shape=list(policy.observation_space["observation"].shape),  # type: ignore[index]
+        num_tasks=num_tasks,
+        action_dim=action_dim,
+        weights={name: [offset, list(shape)] for name, (offset, shape) in layout.entries.items()},
+        templates=templates,
+        masks=masks,
+    )
+
+
 def export_runtime(
     policy: MoDeCPolicy,
     folder: Union[str, Path],
@@ -221,50 +279,17 @@ def export_runtime(
     :param seed: Seed of the sampled and the check observations
     """
     folder = output_folder(folder)
-    net = policy.actor.base_net
     layout = weight_layout(policy)
-    layout.write(str(folder / WEIGHTS_FILE))
     observation_dim = int(np.prod(policy.observation_space["observation"].shape))  # type: ignore[index]
     num_tasks = int(np.prod(policy.observation_space["task"].shape))  # type: ignore[index]
-    action_dim = int(policy.action_space.shape[0])  # type: ignore[index]
     layers = mlp_arrays(policy.ms_selector.net)
     save_checked(selector_graph(layers, observation_dim, num_tasks), str(folder / SELECTOR_FILE))
-    save_checked(generic_graph(layout, net.num_layers, observation_dim, num_tasks, action_dim), str(folder / GENERIC_NAME))
-
     if states is None:
         states = sample_states(policy, num_states, seed)
     frequent = selected_masks(policy, *states)
-    frequent[mask_key(np.ones(policy.total_modules))] += 1  # the full net's pass
-    masks = [key for key, _ in frequent.most_common(max_masks)]
-    patterns = list(count_patterns(net.num_layers, net.num_modules))
-    if len(patterns) > max_templates:
-        patterns = sorted(
-            {tuple(int(c) for c in np.array(list(key), int).reshape(net.num_layers, -1).sum(1)) for key in masks}
-        )
-    templates = {}
-    for counts in patterns:
-        name = template_name(counts)
-        model = template_graph(layout, counts, observation_dim, num_tasks, action_dim)
-        if counts == patterns[-1]:  # the checker reads the weights file for each graph: one template is checked
-            save_checked(model, str(folder / name))
-        else:
-            onnx.save(model, str(folder / name))
-        templates["".join(map(str, counts))] = name
-    write_manifest(
-        folder,
-        dict(
-            num_layers=net.num_layers,
-            num_modules=net.num_modules,
-            module_width=net.module_width,
-            observation_dim=observation_dim,
-            observation_shape=list(policy.observation_space["observation"].shape),  # type: ignore[index]
-            num_tasks=num_tasks,
-            action_dim=action_dim,
-            weights={name: [offset, list(shape)] for name, (offset, shape) in layout.entries.items()},
-            templates=templates,
-            masks=masks,
-        ),
-    )
+    content = write_masked_actor(policy, folder, layout, frequent, max_masks, max_templates)
+    write_manifest(folder, content)
+    masks, templates = content["masks"], content["templates"]
     max_error = float("nan")
     if check > 0:
         max_error = check_runtime(policy, ModularRuntime(folder), check, seed)

@@ -7,11 +7,17 @@ from typing import Any, Union
 
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.budgeted import BudgetedRuntime
+from sb3_modec.runtime.d2nn import D2NNRuntime
 from sb3_modec.runtime.manifest import manifest_method, read_manifest
 from sb3_modec.runtime.runtime import ModularRuntime
 
 #: The runtime class of each method, by the manifest's ``method``
-RUNTIMES: dict[str, type[StepRuntime]] = {"modec": ModularRuntime, "dsnet": BudgetedRuntime, "rlaa": BudgetedRuntime}
+RUNTIMES: dict[str, type[StepRuntime]] = {
+    "modec": ModularRuntime,
+    "dsnet": BudgetedRuntime,
+    "rlaa": BudgetedRuntime,
+    "d2nn": D2NNRuntime,
+}
 
 
 def load_runtime(folder: Union[str, Path], threads: int = 1, **kwargs: Any) -> StepRuntime:
