@@ -5,7 +5,8 @@ Command line: ``python -m sb3_modec demo | evaluate | calibrate | export`` (``py
 - ``evaluate``: constrained evaluation of saved models on devices: the paper's tables, CSV / JSON and plots;
 - ``calibrate``: fit a device adapter (time budget -> K) on a device, optionally saving the raw (K, latency) samples
   as a profiled-device file (``--device profiled:<file>`` replays them elsewhere);
-- ``export``: the folder the deployment runtime (:mod:`sb3_modec.runtime`) loads: pi_ms and the actor as ONNX graphs;
+- ``export``: the folder the deployment runtime (:mod:`sb3_modec.runtime`) loads: the configuration choice and the
+  actor as ONNX graphs (MoDeC's pi_ms and modules; a baseline's gate, control nodes and configurations);
 - ``compare``: an experiment's methods x seeds trained as Ray Tune trials, evaluated, and aggregated over seeds.
 """
 
@@ -194,9 +195,20 @@ def calibrate(args: argparse.Namespace) -> None:
 
 def export(args: argparse.Namespace) -> None:
     """Write the deployment runtime's folder and check its actions against ``predict`` on random observations."""
+    model = load_model(args.model)
+    if not isinstance(model, MoDeC):  # a baseline: one zip (a per-condition model too) -> one folder
+        from sb3_modec.runtime.baseline_export import export_baseline  # torch + onnx: only for this command
+
+        states = None if args.env is None else env_states(args.env, model.policy.num_budgets, args.states, args.seed)
+        baseline = export_baseline(
+            model.policy, args.output, states=states, num_states=args.states, check=args.check, seed=args.seed
+        )
+        print(f"Exported the {baseline.method} model to {baseline.folder}: {baseline.graphs} graphs")
+        if baseline.checked:
+            print(f"Max |runtime - predict| over {baseline.checked} random observations and K: {baseline.max_error:.2e}")
+        return
     from sb3_modec.runtime.export import export_runtime  # torch + onnx: only for this command
 
-    model = load_model(args.model, algorithms=["modec"])
     states = None
     if args.env is not None:
         states = env_states(args.env, model.policy.total_modules, args.states, args.seed)
@@ -210,7 +222,8 @@ def export(args: argparse.Namespace) -> None:
 
 
 def env_states(env_id: str, num_modules: int, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` (state, task one-hot) pairs visited by random actions in the env (for the export's mask collection)."""
+    """``count`` (state, task one-hot) pairs visited by random actions in the env (on which an export collects the
+    configurations its runtime builds sessions for)."""
     env = make_modec_env(env_id, num_modules=num_modules)
     env.action_space.seed(seed)
     states, tasks = [], []
@@ -327,10 +340,12 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     calibrate_parser.set_defaults(func=calibrate)
 
     export_parser = commands.add_parser("export", help="write the deployment runtime's folder (ONNX graphs + manifest)")
-    export_parser.add_argument("--model", required=True, help="saved model (.zip)")
+    export_parser.add_argument("--model", required=True, help="saved MoDeC or baseline model (.zip; one per condition)")
     export_parser.add_argument("--output", required=True, help="folder to write (an existing export is replaced)")
-    export_parser.add_argument("--env", help="collect pi_ms's masks on states of this env (default: sampled observations)")
-    export_parser.add_argument("--states", type=int, default=256, help="states on which pi_ms's masks are collected")
+    export_parser.add_argument(
+        "--env", help="collect the masks pi_ms (or D2NN's control nodes) pick on states of this env (default: sampled)"
+    )
+    export_parser.add_argument("--states", type=int, default=256, help="states on which the masks are collected")
     export_parser.add_argument("--check", type=int, default=64, help="random observations to compare with predict")
     export_parser.add_argument("--seed", type=int, default=0)
     export_parser.set_defaults(func=export)

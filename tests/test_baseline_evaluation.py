@@ -175,10 +175,10 @@ def test_bad_models_raise_value_errors(one_model_baselines, d2nn_dir, tmp_path):
         D2NN("MultiInputPolicy", env(), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0).save(twin / f"{name}.zip")
     with pytest.raises(ValueError, match="share a target_budget"):
         load_methods("D2NN", str(twin))
-    method = BaselineMethod("DS-Net", one_model_baselines["DS-Net"].policy)
+    drnet = DRNet("MultiInputPolicy", env(), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0)
     observation = env().reset(seed=0)[0]
-    with pytest.raises(ValueError, match="no graphs for the baselines"):
-        method.step_pass(observation, load_device("host:onnx"))
+    with pytest.raises(ValueError, match="no graphs for DRNetPolicy; it runs MoDeC, DS-Net, RL-AA and D2NN"):
+        PerConditionMethod("DRNet", [drnet.policy]).step_pass(observation, load_device("host:onnx"))
     with pytest.raises(ValueError, match="takes no device adapter"):
         with load_methods("D2NN", str(d2nn_dir))[0].using(adapter=object()):  # type: ignore[arg-type]
             pass
@@ -216,3 +216,52 @@ def test_budgets_derived_over_every_adaptive_method(one_model_baselines):
             n_episodes=1,
             **SMALL,
         )
+
+
+@pytest.mark.parametrize("name", ["DS-Net", "RL-AA"])
+def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baselines, name):
+    """host:onnx times the baseline's runtime pass (gate and chosen configuration), with the eager pass's choice,
+    cost and action; its calibration and cells run as on any device (no time is asserted: the machine is shared)."""
+    pytest.importorskip("onnxruntime", reason="needs the [export] extra")
+    pytest.importorskip("onnx", reason="needs the [export] extra")
+    from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass
+
+    policy = one_model_baselines[name].policy
+    method, device = BaselineMethod(name, policy), load_device("host:onnx")
+    observation = env().reset(seed=0)[0]
+    with method.using():
+        for k in (1, 8, 16):
+            budgeted = {**observation, "budget": np.array([k, 0.0], dtype=np.float32)}
+            step, eager = method.step_pass(budgeted, device), method.step_pass(budgeted)
+            assert isinstance(step, BaselineRuntimePass) and step.configuration == eager.configuration
+            assert step.cost == eager.cost and device.latency_ms(step.cost, step) > 0
+            eager()
+            np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
+    results = evaluate_constrained([method], [device], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
+    assert {cell.device for cell in results.cells} == {"host-onnx"}
+    assert all(cell.steps > 0 and cell.mean_flops > 0 for cell in results.cells)
+    assert all(sorted({k for k, _ in c.samples}) == list(range(1, 17)) for c in results.calibrations)
+
+
+def test_per_condition_directory_evaluates_on_the_deployment_runtime(d2nn_dir, one_model_baselines):
+    """D2NN's models on host:onnx: each calibrated on its runtime's passes, each cell run or reported as no model."""
+    pytest.importorskip("onnxruntime", reason="needs the [export] extra")
+    pytest.importorskip("onnx", reason="needs the [export] extra")
+    from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass
+
+    (method,) = load_methods("D2NN", str(d2nn_dir))
+    device = load_device("host:onnx")
+    observation = env().reset(seed=0)[0]
+    for target in method.models:
+        with method.condition(target):
+            step, eager = method.step_pass(observation, device), method.step_pass(observation)
+            assert isinstance(step, BaselineRuntimePass) and th.equal(step.configuration, eager.configuration)
+            assert step.cost == eager.cost
+            step(), eager()
+            np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
+    calibrations = calibrate_conditions(method, device, env(), **SMALL)
+    assert [c.target_budget for c in calibrations] == [8, 16] and all(c.latency_target_ms > 0 for c in calibrations)
+    ds_net = BaselineMethod("DS-Net", one_model_baselines["DS-Net"].policy)  # gives the cells' budgets
+    results = evaluate_constrained([method, ds_net], [device], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
+    cells = [cell for cell in results.cells if cell.method == "D2NN"]
+    assert len(cells) == 2 and all(cell.note == "no model" or cell.steps > 0 for cell in cells)

@@ -11,7 +11,8 @@ pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[e
 from budgeted_helpers import SMALL_POLICY
 
 from sb3_modec import make_modec_env
-from sb3_modec.baselines import D2NN, RLAA, DSNet
+from sb3_modec.baselines import D2NN, RLAA, DRNet, DSNet
+from sb3_modec.cli import main
 from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
 
@@ -144,3 +145,23 @@ def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
     finally:
         with th.no_grad():
             last.bias.copy_(saved)
+
+
+def test_cli_exports_baseline_zips(d2nn, tmp_path, capsys):
+    """``export`` takes a baseline's zip (a per-condition model's too: one zip, one folder) and checks it."""
+    dsnet = DSNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0)
+    for name, model in (("dsnet", dsnet), ("d2nn", d2nn[0])):
+        model.save(tmp_path / f"{name}.zip")
+        output = tmp_path / f"{name}_runtime"
+        main(["export", "--model", str(tmp_path / f"{name}.zip"), "--output", str(output), "--env", ENV_ID, "--states", "8"])
+        printed = capsys.readouterr().out
+        assert f"Exported the {name} model" in printed and float(printed.split("and K: ")[-1].split()[0]) < 1e-5
+        runtime = load_runtime(output)
+        obs = env_observations(1)[0]
+        np.testing.assert_allclose(runtime.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
+    DRNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=dict(node_width=16, gate_width=8), seed=0).save(
+        tmp_path / "drnet.zip"
+    )
+    with pytest.raises(SystemExit):
+        main(["export", "--model", str(tmp_path / "drnet.zip"), "--output", str(tmp_path / "drnet"), "--check", "0"])
+    assert "DRNetPolicy has no baseline runtime" in capsys.readouterr().err

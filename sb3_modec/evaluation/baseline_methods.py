@@ -39,6 +39,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_modec.baselines.budgeted import BudgetedPolicy
+from sb3_modec.baselines.d2nn.policies import D2NNPolicy
 from sb3_modec.baselines.per_condition import PerConditionPolicy
 from sb3_modec.common.budgets import MovingBudget
 from sb3_modec.common.wrappers import BudgetWrapper
@@ -49,15 +50,59 @@ from sb3_modec.evaluation.results import Budget, Calibration
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
 BaselinePolicy = Union[BudgetedPolicy, PerConditionPolicy]
+#: The baselines' policies with a deployment runtime (:mod:`sb3_modec.runtime`): DS-Net and RL-AA (budgeted), D2NN
+RUNTIME_POLICIES = (BudgetedPolicy, D2NNPolicy)
 
 
-def check_device(device: Optional[Device], method: str) -> None:
-    """A baseline's pass runs eager torch: refuse a device that times the deployment runtime."""
-    if device is not None and getattr(device, "runs_runtime", False):
+def runs_runtime(device: Optional[Device]) -> bool:
+    """Whether a device times the deployment runtime (``host:onnx``) rather than the eager torch pass."""
+    return device is not None and bool(getattr(device, "runs_runtime", False))
+
+
+def check_device(device: Optional[Device], policy: BaselinePolicy, method: str) -> None:
+    """Refuse a device that times the deployment runtime for a baseline that has none (DRNet's is not written yet)."""
+    if runs_runtime(device) and not isinstance(policy, RUNTIME_POLICIES):
+        assert device is not None
         raise ValueError(
             f"method {method!r}: device {device.label} times the deployment runtime (ONNX graphs), which has no graphs "
-            "for the baselines; time every method with the eager pass on device 'host' instead"
+            f"for {type(policy).__name__}; it runs MoDeC, DS-Net, RL-AA and D2NN. Time this method with the eager "
+            "pass on device 'host' instead"
         )
+
+
+def adapted_k(k: int, time_budget: float, adapter: Optional[DeviceAdapter], on_infeasible: str) -> int:
+    """The module budget K a baseline runs: the adapter's for the step's time budget when set and > 0, else ``k``."""
+    if adapter is None or time_budget <= 0:
+        return k
+    return int(adapter.predict_k(time_budget, on_infeasible=on_infeasible))
+
+
+def make_baseline_pass(
+    policy: BaselinePolicy,
+    observation: dict[str, np.ndarray],
+    device: Optional[Device],
+    method: str,
+    adapter: Optional[DeviceAdapter] = None,
+    on_infeasible: str = "raise",
+):  # -> BaselinePass or sb3_modec.evaluation.runtime_pass.BaselineRuntimePass
+    """
+    The pass a device times: on the baseline's deployment runtime for a device that ``runs_runtime`` (``host:onnx``,
+    :class:`~sb3_modec.evaluation.runtime_pass.BaselineRuntimePass`), else the eager torch pass (:class:`BaselinePass`).
+
+    :param policy: The baseline's policy
+    :param observation: A Dict observation (arrays, no batch dimension)
+    :param device: The device that will time the pass (``None``: eager)
+    :param method: The method's name, for the messages
+    :param adapter: Device adapter turning the time budget into K
+    :param on_infeasible: The adapter's ``predict_k`` setting
+    """
+    check_device(device, policy, method)
+    if runs_runtime(device):
+        from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass, policy_runtime  # its module imports this one
+
+        runtime = policy_runtime(policy, getattr(device, "threads", 1))  # type: ignore[arg-type]
+        return BaselineRuntimePass(policy, observation, runtime, adapter, on_infeasible)
+    return BaselinePass(policy, observation, adapter, on_infeasible)
 
 
 class BaselinePass:
@@ -93,9 +138,7 @@ class BaselinePass:
         self.action: Optional[th.Tensor] = None
 
     def _budget_k(self, k: int) -> int:
-        if self.adapter is None or self.time_budget <= 0:
-            return k
-        return int(self.adapter.predict_k(self.time_budget, on_infeasible=self.on_infeasible))
+        return adapted_k(k, self.time_budget, self.adapter, self.on_infeasible)
 
     def __call__(self) -> th.Tensor:
         with th.no_grad():
@@ -155,16 +198,16 @@ class BaselineMethod:
             self.adapter, self.on_infeasible = saved[2], saved[3]
 
     def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> BaselinePass:
-        """One evaluation step's pass, K from the adapter set by :meth:`using`."""
-        check_device(device, self.name)
-        return BaselinePass(self._policy, obs, self.adapter, self.on_infeasible)
+        """One evaluation step's pass (:func:`make_baseline_pass`), K from the adapter set by :meth:`using`."""
+        return make_baseline_pass(self._policy, obs, device, self.name, self.adapter, self.on_infeasible)
 
     def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
         """``factory(k)``: the pass on ``observation`` given module budget K = k and no time budget."""
-        check_device(device, self.name)
+        check_device(device, self._policy, self.name)
 
         def factory(k: int) -> tuple[PassCost, BaselinePass]:
-            step = BaselinePass(self._policy, {**observation, "budget": np.array([k, 0.0], dtype=np.float32)})
+            budget = np.array([k, 0.0], dtype=np.float32)
+            step = make_baseline_pass(self._policy, {**observation, "budget": budget}, device, self.name)
             return step.cost, step
 
         return factory
@@ -237,15 +280,16 @@ class PerConditionMethod:
         yield
 
     def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> BaselinePass:
-        check_device(device, self.name)
-        return BaselinePass(self.policy, obs)
+        """One evaluation step's pass of the current model (:func:`make_baseline_pass`)."""
+        return make_baseline_pass(self.policy, obs, device, self.name)
 
     def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
         """``factory(k)``: the current model's pass on ``observation`` (K = k is only checked by the model)."""
-        check_device(device, self.name)
+        check_device(device, self.policy, self.name)
 
         def factory(k: int) -> tuple[PassCost, BaselinePass]:
-            step = BaselinePass(self.policy, {**observation, "budget": np.array([k, 0.0], dtype=np.float32)})
+            budget = np.array([k, 0.0], dtype=np.float32)
+            step = make_baseline_pass(self.policy, {**observation, "budget": budget}, device, self.name)
             return step.cost, step
 
         return factory
@@ -291,6 +335,10 @@ def calibrate_conditions(
         with method.condition(target):
             states = method.states(env, num_states, seed)
             factories = [method.pass_factory(state, device) for state in states]
+            if runs_runtime(device):  # every session the passes need, built before any is timed
+                from sb3_modec.evaluation.runtime_pass import prepare_baseline_runtime
+
+                prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states)
             samples = collect_latency_samples(device, factories, [n], samples_per_k * n, label_by_budget=True)
         targets = latency_targets(samples, quantile, safety_margin=safety_margin)
         calibrations.append(

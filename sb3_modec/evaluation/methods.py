@@ -255,7 +255,8 @@ def calibrate_method(
     :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
     """
     with method.using():
-        on_runtime = isinstance(method, Method) and getattr(device, "runs_runtime", False)
+        runtime_device = bool(getattr(device, "runs_runtime", False))
+        on_runtime = isinstance(method, Method) and runtime_device
         if on_runtime:  # export on the states the policy visits
             from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_masks
 
@@ -266,6 +267,10 @@ def calibrate_method(
         if on_runtime:  # sessions for every calibration pass before any is timed, as a deployment builds them at load
             prepare_masks(method.policy, runtime, states)
         factories = [method.pass_factory(state, device) for state in states]
+        if runtime_device and not on_runtime:  # a baseline: its runtime exported on these states, every session built
+            from sb3_modec.evaluation.runtime_pass import prepare_baseline_runtime
+
+            prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states)
         samples = collect_latency_samples(
             device, factories, range(1, method.total_modules + 1), samples_per_k, label_by_budget=method.label_by_budget
         )

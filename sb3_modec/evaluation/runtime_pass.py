@@ -1,8 +1,11 @@
 """The evaluation's pass on the deployment runtime: what a device with ``runs_runtime`` (``host:onnx``) times.
 
-The policy is exported once (:func:`sb3_modec.runtime.export.export_runtime`, into a temporary folder that lives as
-long as the policy) and its runtime is reused by every pass of that policy: a snapshot of the weights at the first
-use, so an evaluation must not train the policy in between (it never does).
+Every method is timed the same way there: its configuration choice and the chosen configuration's graph on ONNX
+Runtime inside the timed call, the conversion of the action outside it (:class:`RuntimePass` for MoDeC,
+:class:`BaselineRuntimePass` for DS-Net, RL-AA and D2NN). The policy is exported once
+(:func:`sb3_modec.runtime.export.export_runtime` or :func:`sb3_modec.runtime.baseline_export.export_baseline`, into a
+temporary folder that lives as long as the policy) and its runtime is reused by every pass of that policy: a
+snapshot of the weights at the first use, so an evaluation must not train the policy in between (it never does).
 """
 
 from __future__ import annotations
@@ -10,11 +13,15 @@ from __future__ import annotations
 import tempfile
 import weakref
 from collections.abc import Sequence
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import torch as th
 
+from sb3_modec.baselines.budgeted import BudgetedPolicy
+from sb3_modec.devices import PassCost
+from sb3_modec.devices.adapter import DeviceAdapter
+from sb3_modec.evaluation.baseline_methods import BaselinePolicy, adapted_k
 from sb3_modec.evaluation.methods import PolicyPass
 from sb3_modec.modec.policies import MoDeCPolicy
 
@@ -63,21 +70,23 @@ def prepare_masks(policy: MoDeCPolicy, runtime, states: Sequence[dict[str, np.nd
 
 
 def policy_runtime(
-    policy: MoDeCPolicy, threads: int = 1, states: Optional[Sequence[dict[str, np.ndarray]]] = None
-):  # -> sb3_modec.runtime.ModularRuntime
+    policy: Union[MoDeCPolicy, BaselinePolicy], threads: int = 1, states: Optional[Sequence[dict[str, np.ndarray]]] = None
+):  # -> sb3_modec.runtime.StepRuntime
     """
-    The deployment runtime of a policy (exported on first use, then cached while the policy lives).
+    The deployment runtime of a policy, MoDeC's or a baseline's (exported on first use, then cached while the policy
+    lives).
 
     :param policy: The policy
     :param threads: ONNX Runtime intra-op threads
-    :param states: Env observations on which the export collects pi_ms's masks, as a deployment exports with
-        ``export --env`` (the calibration passes the policy's own rollouts); ``None``: sampled states. Only the first
-        call of a policy exports: later ones reuse its runtime
+    :param states: Env observations on which the export collects the masks pi_ms (or D2NN's control nodes) pick, as
+        a deployment exports with ``export --env`` (the calibration passes the policy's own rollouts); ``None``:
+        sampled states. Only the first call of a policy exports: later ones reuse its runtime
     """
     key = (id(policy), threads)
     if key not in _RUNTIMES:
         try:
-            from sb3_modec.runtime import ModularRuntime
+            from sb3_modec.runtime import load_runtime
+            from sb3_modec.runtime.baseline_export import export_baseline
             from sb3_modec.runtime.export import export_runtime
         except ImportError as error:
             raise ValueError(
@@ -90,10 +99,11 @@ def policy_runtime(
             arrays = tuple(
                 np.stack([np.asarray(obs[key], np.float32).reshape(-1) for obs in states]) for key in ("observation", "task")
             )
-        report = export_runtime(policy, folder.name, states=arrays, num_states=EXPORT_STATES, max_masks=EXPORT_MASKS, check=16)
+        export = export_runtime if isinstance(policy, MoDeCPolicy) else export_baseline
+        report = export(policy, folder.name, states=arrays, num_states=EXPORT_STATES, max_masks=EXPORT_MASKS, check=16)  # type: ignore[operator]
         if not report.max_error < 1e-4:
             raise ValueError(f"the exported runtime differs from predict by {report.max_error:.2e}")
-        runtime = ModularRuntime(folder.name, threads=threads)
+        runtime = load_runtime(folder.name, threads=threads)
         runtime._folder_handle = folder  # type: ignore[attr-defined]  (removed with the runtime)
         _RUNTIMES[key] = runtime
         weakref.finalize(policy, _RUNTIMES.pop, key, None)
@@ -167,3 +177,70 @@ class RuntimePass(PolicyPass):
             action = runtime.run_actor(self._observation, self._task, self._mask)
         self._env_action = action
         return action
+
+
+def prepare_baseline_runtime(policy: BaselinePolicy, threads: int, states: Sequence[dict[str, np.ndarray]]):
+    """
+    A baseline's runtime with every session its passes on ``states`` need, built before any pass is timed (as a
+    deployment builds them at load): exported on those states if not yet, and D2NN's masks on them prepared (DS-Net's
+    and RL-AA's configurations all have sessions from the start).
+
+    :return: the runtime (:func:`policy_runtime`)
+    """
+    runtime = policy_runtime(policy, threads, states=states)
+    if not isinstance(policy, BudgetedPolicy):  # D2NN: a session per mask
+        runtime.prepare([runtime.choose(state["observation"], state["task"]) for state in states], skip_missing=True)
+    return runtime
+
+
+class BaselineRuntimePass:
+    """
+    One batch-1 pass of a baseline on its deployment runtime: its :class:`PassCost` and a closure running it.
+
+    As :class:`~sb3_modec.evaluation.baseline_methods.BaselinePass` on the eager path: the configuration defining
+    the cost is chosen beforehand (untimed), by the runtime's own choice network (the gate or the control nodes:
+    the policy's ``configuration``, tested), so that no torch runs right before the timed call; its cost is the
+    policy's ``pass_cost``. Calling the object runs the pass as deployed: the adapter's K for the step's time budget
+    (when an adapter is set and the budget is > 0), then the runtime's ``act``: the choice network and the chosen
+    configuration's graph. :attr:`action` is the action in the policy's [-1, 1] scale, converted outside the timing.
+
+    :param policy: The baseline's policy
+    :param observation: A Dict observation (arrays, no batch dimension)
+    :param runtime: Its runtime (:func:`policy_runtime`)
+    :param adapter: Device adapter turning the time budget into K (``None``: the K of the observation)
+    :param on_infeasible: The adapter's ``predict_k`` setting for budgets below what K = 1 needs
+    """
+
+    def __init__(
+        self,
+        policy: BaselinePolicy,
+        observation: dict[str, np.ndarray],
+        runtime,
+        adapter: Optional[DeviceAdapter] = None,
+        on_infeasible: str = "raise",
+    ) -> None:
+        self.policy, self.runtime, self.adapter, self.on_infeasible = policy, runtime, adapter, on_infeasible
+        budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)
+        self.time_budget = float(budget[1])
+        #: The module budget K the method is given for this step
+        self.k = adapted_k(int(budget[0]), self.time_budget, adapter, on_infeasible)
+        self._observation = np.asarray(observation["observation"], np.float32).reshape(1, -1)
+        self._task = np.asarray(observation["task"], np.float32).reshape(1, -1)
+        if isinstance(policy, BudgetedPolicy):
+            self.configuration = runtime.choose(self._observation, self._task, self.k)
+        else:  # D2NN's mask (the K of the observation is only checked)
+            self.configuration = th.as_tensor(runtime.choose(self._observation, self._task), dtype=th.float32)
+        self.cost: PassCost = policy.pass_cost(self.configuration)
+        self._env_action: Optional[np.ndarray] = None
+
+    @property
+    def action(self) -> Optional[th.Tensor]:
+        """The last call's action in the policy's [-1, 1] scale, as the eager pass's (converted outside the timing)."""
+        if self._env_action is None:
+            return None
+        return th.as_tensor(self.policy.scale_action(self._env_action.reshape(1, -1)))
+
+    def __call__(self) -> np.ndarray:
+        k = adapted_k(self.k, self.time_budget, self.adapter, self.on_infeasible)
+        self._env_action = self.runtime.act(self._observation, self._task, k)
+        return self._env_action
