@@ -175,10 +175,6 @@ def test_bad_models_raise_value_errors(one_model_baselines, d2nn_dir, tmp_path):
         D2NN("MultiInputPolicy", env(), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0).save(twin / f"{name}.zip")
     with pytest.raises(ValueError, match="share a target_budget"):
         load_methods("D2NN", str(twin))
-    drnet = DRNet("MultiInputPolicy", env(), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0)
-    observation = env().reset(seed=0)[0]
-    with pytest.raises(ValueError, match="no graphs for DRNetPolicy; it runs MoDeC, DS-Net, RL-AA and D2NN"):
-        PerConditionMethod("DRNet", [drnet.policy]).step_pass(observation, load_device("host:onnx"))
     with pytest.raises(ValueError, match="takes no device adapter"):
         with load_methods("D2NN", str(d2nn_dir))[0].using(adapter=object()):  # type: ignore[arg-type]
             pass
@@ -243,13 +239,24 @@ def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baseli
     assert all(sorted({k for k, _ in c.samples}) == list(range(1, 17)) for c in results.calibrations)
 
 
-def test_per_condition_directory_evaluates_on_the_deployment_runtime(d2nn_dir, one_model_baselines):
-    """D2NN's models on host:onnx: each calibrated on its runtime's passes, each cell run or reported as no model."""
+@pytest.fixture(scope="module")
+def drnet_dir(tmp_path_factory):
+    """A directory of untrained DRNet models for target_budget 8 and 16."""
+    folder = tmp_path_factory.mktemp("drnet")
+    for target in (8, 16):
+        DRNet("MultiInputPolicy", env(), target_budget=target, policy_kwargs=DRNET_POLICY, seed=0).save(folder / f"t{target}")
+    return folder
+
+
+@pytest.mark.parametrize("name", ["D2NN", "DRNet"])
+def test_per_condition_directory_evaluates_on_the_deployment_runtime(name, d2nn_dir, drnet_dir, one_model_baselines):
+    """A per-condition method's models on host:onnx: each calibrated on its runtime's passes (with the eager pass's
+    choice, cost and action), each cell run or reported as no model (no time is asserted: the machine is shared)."""
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
     from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass
 
-    (method,) = load_methods("D2NN", str(d2nn_dir))
+    (method,) = load_methods(name, str(d2nn_dir if name == "D2NN" else drnet_dir))
     device = load_device("host:onnx")
     observation = env().reset(seed=0)[0]
     for target in method.models:
@@ -263,5 +270,5 @@ def test_per_condition_directory_evaluates_on_the_deployment_runtime(d2nn_dir, o
     assert [c.target_budget for c in calibrations] == [8, 16] and all(c.latency_target_ms > 0 for c in calibrations)
     ds_net = BaselineMethod("DS-Net", one_model_baselines["DS-Net"].policy)  # gives the cells' budgets
     results = evaluate_constrained([method, ds_net], [device], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
-    cells = [cell for cell in results.cells if cell.method == "D2NN"]
+    cells = [cell for cell in results.cells if cell.method == name]
     assert len(cells) == 2 and all(cell.note == "no model" or cell.steps > 0 for cell in cells)

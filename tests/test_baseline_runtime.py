@@ -13,11 +13,12 @@ from budgeted_helpers import SMALL_POLICY
 from sb3_modec import make_modec_env
 from sb3_modec.baselines import D2NN, RLAA, DRNet, DSNet
 from sb3_modec.cli import main
-from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, ModularRuntime, load_runtime
+from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, DRNetRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 D2NN_POLICY = dict(module_width=16, routing_width=16, net_arch=[32, 32])
+DRNET_POLICY = dict(node_width=16, gate_width=8, net_arch=[32, 32])
 
 
 def env_observations(n: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -109,7 +110,8 @@ def d2nn(tmp_path_factory):
     """An untrained D2NN (target 8) whose control nodes keep about half of the modules, and its export."""
     model = D2NN("MultiInputPolicy", make_modec_env(ENV_ID), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0)
     folder = tmp_path_factory.mktemp("export") / "d2nn"
-    report = export_baseline(model.policy, folder, states=env_states(64), check=16)
+    # templates for the listed masks' patterns only (the 624 of 4 x 4 take the export most of its time)
+    report = export_baseline(model.policy, folder, states=env_states(64), max_templates=0, check=16)
     assert report.method == "d2nn" and report.max_error < 1e-5
     return model, folder
 
@@ -138,7 +140,8 @@ def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
     try:
         with th.no_grad():
             last.bias.fill_(-100.0)
-        runtime = load_runtime(export_baseline(model.policy, tmp_path / "none", states=env_states(8), check=0).folder)
+        report = export_baseline(model.policy, tmp_path / "none", states=env_states(8), max_templates=0, check=0)
+        runtime = load_runtime(report.folder)
         for obs in env_observations(8):
             assert runtime.choose(obs["observation"], obs["task"]).sum() == 1
             np.testing.assert_allclose(runtime.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
@@ -147,10 +150,11 @@ def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
             last.bias.copy_(saved)
 
 
-def test_cli_exports_baseline_zips(d2nn, tmp_path, capsys):
+def test_cli_exports_baseline_zips(tmp_path, capsys):
     """``export`` takes a baseline's zip (a per-condition model's too: one zip, one folder) and checks it."""
     dsnet = DSNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0)
-    for name, model in (("dsnet", dsnet), ("d2nn", d2nn[0])):
+    drnet = DRNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=DRNET_POLICY, seed=0)
+    for name, model in (("dsnet", dsnet), ("drnet", drnet)):  # D2NN's export: the fixture's
         model.save(tmp_path / f"{name}.zip")
         output = tmp_path / f"{name}_runtime"
         main(["export", "--model", str(tmp_path / f"{name}.zip"), "--output", str(output), "--env", ENV_ID, "--states", "8"])
@@ -159,9 +163,39 @@ def test_cli_exports_baseline_zips(d2nn, tmp_path, capsys):
         runtime = load_runtime(output)
         obs = env_observations(1)[0]
         np.testing.assert_allclose(runtime.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
-    DRNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=dict(node_width=16, gate_width=8), seed=0).save(
-        tmp_path / "drnet.zip"
-    )
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "mine.txt").write_text("mine")
     with pytest.raises(SystemExit):
-        main(["export", "--model", str(tmp_path / "drnet.zip"), "--output", str(tmp_path / "drnet"), "--check", "0"])
-    assert "DRNetPolicy has no baseline runtime" in capsys.readouterr().err
+        main(["export", "--model", str(tmp_path / "drnet.zip"), "--output", str(tmp_path / "notes"), "--check", "0"])
+    assert "refusing to overwrite" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def drnet(tmp_path_factory):
+    """An untrained DRNet (target 16) and its export on env states."""
+    model = DRNet("MultiInputPolicy", make_modec_env(ENV_ID), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0)
+    folder = tmp_path_factory.mktemp("export") / "drnet"
+    report = export_baseline(model.policy, folder, states=env_states(64), check=16)
+    assert report.method == "drnet" and report.max_error < 1e-5
+    return model, folder
+
+
+def test_drnet_runtime_matches_predict_and_the_gates(drnet):
+    model, folder = drnet
+    runtime = load_runtime(folder)
+    assert isinstance(runtime, DRNetRuntime) and runtime.target_budget == 16
+    errors, paths = [], set()
+    for obs in env_observations(64):
+        gates = runtime.choose(obs["observation"], obs["task"])
+        np.testing.assert_array_equal(gates, model.policy.configuration(obs).numpy() > 0.5)
+        paths.add(gates.tobytes())
+        errors.append(np.abs(runtime.predict(obs) - model.predict(obs, deterministic=True)[0]).max())
+    assert max(errors) < 1e-5
+    assert len(paths) > 1 and runtime.misses == 0  # the paths differ by state; the export saw these states
+    generic = DRNetRuntime(folder, sessions=[])  # every cell on its generic (dense) graph: the same actions
+    with pytest.warns(UserWarning, match="runs the generic cell"):
+        for obs in env_observations(8):
+            np.testing.assert_allclose(generic.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
+    assert generic.misses == 8 * runtime.num_cells
+    with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
+        runtime.act(obs["observation"], obs["task"], 17)

@@ -20,12 +20,13 @@ The paper's baselines as methods of the constrained evaluation, on MoDeC's proto
   moving budget the lowest budget of its range has to fit (the model cannot change within an episode). The
   model's observations carry K = N (it only checks K).
 
-The timed pass of every baseline (:class:`BaselinePass`) is batch 1, eager torch: its own configuration choice
-(gate, high-level policy, control nodes or path gates) and only the chosen configuration's computation
-(``policy._predict``, which runs one configuration for a batch of one); its cost is the policy's ``pass_cost`` of
-the configuration it picks, so simulated devices model it and its FLOPs are counted. The deployment runtime
-(``host:onnx``) has no graphs for the baselines: a device that ``runs_runtime`` raises a ``ValueError`` (time them
-with ``host``, the eager path, as MoDeC's eager pass is timed there).
+The timed pass of every baseline is batch 1: its own configuration choice (gate, high-level policy, control nodes
+or path gates) and only the chosen configuration's computation (:func:`make_baseline_pass`). On a device that
+``runs_runtime`` (``host:onnx``) it is the baseline's deployment runtime, timed as MoDeC's is
+(:class:`~sb3_modec.evaluation.runtime_pass.BaselineRuntimePass`: the policy exported once, every session the
+calibration's passes need built before any is timed); elsewhere it is eager torch (:class:`BaselinePass`:
+``policy._predict``, which runs one configuration for a batch of one). Its cost is the policy's ``pass_cost`` of the
+configuration it picks either way, so simulated devices model it and its FLOPs are counted.
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_modec.baselines.budgeted import BudgetedPolicy
-from sb3_modec.baselines.d2nn.policies import D2NNPolicy
 from sb3_modec.baselines.per_condition import PerConditionPolicy
 from sb3_modec.common.budgets import MovingBudget
 from sb3_modec.common.wrappers import BudgetWrapper
@@ -50,24 +50,11 @@ from sb3_modec.evaluation.results import Budget, Calibration
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
 BaselinePolicy = Union[BudgetedPolicy, PerConditionPolicy]
-#: The baselines' policies with a deployment runtime (:mod:`sb3_modec.runtime`): DS-Net and RL-AA (budgeted), D2NN
-RUNTIME_POLICIES = (BudgetedPolicy, D2NNPolicy)
 
 
 def runs_runtime(device: Optional[Device]) -> bool:
     """Whether a device times the deployment runtime (``host:onnx``) rather than the eager torch pass."""
     return device is not None and bool(getattr(device, "runs_runtime", False))
-
-
-def check_device(device: Optional[Device], policy: BaselinePolicy, method: str) -> None:
-    """Refuse a device that times the deployment runtime for a baseline that has none (DRNet's is not written yet)."""
-    if runs_runtime(device) and not isinstance(policy, RUNTIME_POLICIES):
-        assert device is not None
-        raise ValueError(
-            f"method {method!r}: device {device.label} times the deployment runtime (ONNX graphs), which has no graphs "
-            f"for {type(policy).__name__}; it runs MoDeC, DS-Net, RL-AA and D2NN. Time this method with the eager "
-            "pass on device 'host' instead"
-        )
 
 
 def adapted_k(k: int, time_budget: float, adapter: Optional[DeviceAdapter], on_infeasible: str) -> int:
@@ -81,7 +68,6 @@ def make_baseline_pass(
     policy: BaselinePolicy,
     observation: dict[str, np.ndarray],
     device: Optional[Device],
-    method: str,
     adapter: Optional[DeviceAdapter] = None,
     on_infeasible: str = "raise",
 ):  # -> BaselinePass or sb3_modec.evaluation.runtime_pass.BaselineRuntimePass
@@ -92,11 +78,9 @@ def make_baseline_pass(
     :param policy: The baseline's policy
     :param observation: A Dict observation (arrays, no batch dimension)
     :param device: The device that will time the pass (``None``: eager)
-    :param method: The method's name, for the messages
     :param adapter: Device adapter turning the time budget into K
     :param on_infeasible: The adapter's ``predict_k`` setting
     """
-    check_device(device, policy, method)
     if runs_runtime(device):
         from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass, policy_runtime  # its module imports this one
 
@@ -199,15 +183,14 @@ class BaselineMethod:
 
     def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> BaselinePass:
         """One evaluation step's pass (:func:`make_baseline_pass`), K from the adapter set by :meth:`using`."""
-        return make_baseline_pass(self._policy, obs, device, self.name, self.adapter, self.on_infeasible)
+        return make_baseline_pass(self._policy, obs, device, self.adapter, self.on_infeasible)
 
     def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
         """``factory(k)``: the pass on ``observation`` given module budget K = k and no time budget."""
-        check_device(device, self._policy, self.name)
 
         def factory(k: int) -> tuple[PassCost, BaselinePass]:
             budget = np.array([k, 0.0], dtype=np.float32)
-            step = make_baseline_pass(self._policy, {**observation, "budget": budget}, device, self.name)
+            step = make_baseline_pass(self._policy, {**observation, "budget": budget}, device)
             return step.cost, step
 
         return factory
@@ -281,15 +264,14 @@ class PerConditionMethod:
 
     def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> BaselinePass:
         """One evaluation step's pass of the current model (:func:`make_baseline_pass`)."""
-        return make_baseline_pass(self.policy, obs, device, self.name)
+        return make_baseline_pass(self.policy, obs, device)
 
     def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
         """``factory(k)``: the current model's pass on ``observation`` (K = k is only checked by the model)."""
-        check_device(device, self.policy, self.name)
 
         def factory(k: int) -> tuple[PassCost, BaselinePass]:
             budget = np.array([k, 0.0], dtype=np.float32)
-            step = make_baseline_pass(self.policy, {**observation, "budget": budget}, device, self.name)
+            step = make_baseline_pass(self.policy, {**observation, "budget": budget}, device)
             return step.cost, step
 
         return factory
@@ -336,9 +318,10 @@ def calibrate_conditions(
             states = method.states(env, num_states, seed)
             factories = [method.pass_factory(state, device) for state in states]
             if runs_runtime(device):  # every session the passes need, built before any is timed
-                from sb3_modec.evaluation.runtime_pass import prepare_baseline_runtime
+                from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, prepare_baseline_runtime
 
-                prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states)
+                export_states = method.states(env, EXPORT_STATES, seed + 1)  # as MoDeC's export: the policy's rollouts
+                prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states, export_states)
             samples = collect_latency_samples(device, factories, [n], samples_per_k * n, label_by_budget=True)
         targets = latency_targets(samples, quantile, safety_margin=safety_margin)
         calibrations.append(

@@ -2,7 +2,7 @@
 
 Every method is timed the same way there: its configuration choice and the chosen configuration's graph on ONNX
 Runtime inside the timed call, the conversion of the action outside it (:class:`RuntimePass` for MoDeC,
-:class:`BaselineRuntimePass` for DS-Net, RL-AA and D2NN). The policy is exported once
+:class:`BaselineRuntimePass` for the four baselines). The policy is exported once
 (:func:`sb3_modec.runtime.export.export_runtime` or :func:`sb3_modec.runtime.baseline_export.export_baseline`, into a
 temporary folder that lives as long as the policy) and its runtime is reused by every pass of that policy: a
 snapshot of the weights at the first use, so an evaluation must not train the policy in between (it never does).
@@ -179,17 +179,24 @@ class RuntimePass(PolicyPass):
         return action
 
 
-def prepare_baseline_runtime(policy: BaselinePolicy, threads: int, states: Sequence[dict[str, np.ndarray]]):
+def prepare_baseline_runtime(
+    policy: BaselinePolicy,
+    threads: int,
+    states: Sequence[dict[str, np.ndarray]],
+    export_states: Optional[Sequence[dict[str, np.ndarray]]] = None,
+):
     """
     A baseline's runtime with every session its passes on ``states`` need, built before any pass is timed (as a
-    deployment builds them at load): exported on those states if not yet, and D2NN's masks on them prepared (DS-Net's
-    and RL-AA's configurations all have sessions from the start).
+    deployment builds them at load): exported (on ``export_states``, default ``states``) if not yet, then the
+    sessions of D2NN's masks and DRNet's cell paths on ``states`` built (DS-Net's and RL-AA's configurations all have
+    sessions from the start).
 
     :return: the runtime (:func:`policy_runtime`)
     """
-    runtime = policy_runtime(policy, threads, states=states)
-    if not isinstance(policy, BudgetedPolicy):  # D2NN: a session per mask
-        runtime.prepare([runtime.choose(state["observation"], state["task"]) for state in states], skip_missing=True)
+    runtime = policy_runtime(policy, threads, states=states if export_states is None else export_states)
+    if not isinstance(policy, BudgetedPolicy):  # a session per configuration
+        for state in states:
+            runtime.prepare_state(state["observation"], state["task"])
     return runtime
 
 
@@ -228,7 +235,7 @@ class BaselineRuntimePass:
         self._task = np.asarray(observation["task"], np.float32).reshape(1, -1)
         if isinstance(policy, BudgetedPolicy):
             self.configuration = runtime.choose(self._observation, self._task, self.k)
-        else:  # D2NN's mask (the K of the observation is only checked)
+        else:  # D2NN's mask, DRNet's edge gates (the K of the observation is only checked)
             self.configuration = th.as_tensor(runtime.choose(self._observation, self._task), dtype=th.float32)
         self.cost: PassCost = policy.pass_cost(self.configuration)
         self._env_action: Optional[np.ndarray] = None

@@ -5,7 +5,8 @@ The deployment runtime: exported graphs run with ONNX Runtime, only the chosen c
 :mod:`sb3_modec.runtime.export` (MoDeC) and :mod:`sb3_modec.runtime.baseline_export` (the baselines; torch, onnx)
 write it, and :func:`load_runtime` loads it with its method's runtime: :class:`ModularRuntime` (MoDeC: pi_ms, then
 only the selected modules), :class:`BudgetedRuntime` (DS-Net, RL-AA: the gate, then the chosen width or actor) or
-:class:`D2NNRuntime` (the control nodes, then only the modules they keep).
+:class:`D2NNRuntime` (the control nodes, then only the modules they keep) or :class:`DRNetRuntime` (cell by cell,
+the gates, then only the active paths).
 Importing this package imports neither torch, gymnasium nor Stable-Baselines3, so it runs on a board with
 ``pip install numpy onnxruntime`` and this package's files.
 """
@@ -13,6 +14,7 @@ Importing this package imports neither torch, gymnasium nor Stable-Baselines3, s
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.budgeted import BudgetedRuntime
 from sb3_modec.runtime.d2nn import D2NNRuntime
+from sb3_modec.runtime.drnet import DRNetRuntime
 from sb3_modec.runtime.load import load_runtime
 from sb3_modec.runtime.masked_actor import MaskedActorRuntime, mask_key
 from sb3_modec.runtime.runtime import ModularRuntime, load_manifest
@@ -20,6 +22,7 @@ from sb3_modec.runtime.runtime import ModularRuntime, load_manifest
 __all__ = [
     "BudgetedRuntime",
     "D2NNRuntime",
+    "DRNetRuntime",
     "MaskedActorRuntime",
     "ModularRuntime",
     "StepRuntime",

@@ -7,7 +7,9 @@ What each method's folder holds (beside ``manifest.json``, whose ``method`` name
   ``configuration_<i>.onnx`` per configuration (a DS-Net width, an RL-AA actor);
 * D2NN (:class:`~sb3_modec.runtime.d2nn.D2NNRuntime`): ``control_nodes.onnx`` and MoDeC's actor part (weights,
   count-pattern templates, generic graph: :func:`~sb3_modec.runtime.export.write_masked_actor`), with the masks
-  the control nodes pick on the export's states listed for sessions at load.
+  the control nodes pick on the export's states listed for sessions at load;
+* DRNet (:class:`~sb3_modec.runtime.drnet.DRNetRuntime`): ``weights.bin``, ``stem.onnx``, the generic cells and
+  one cell template per used-edge pattern seen on the export's states (:mod:`sb3_modec.runtime.drnet_graphs`).
 
 A per-condition model (D2NN, DRNet) is one zip, so one folder: a set of conditions is a set of folders.
 """
@@ -23,35 +25,41 @@ from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
+import onnx
 import torch as th
 
 from sb3_modec.baselines.budgeted import BudgetedPolicy
 from sb3_modec.baselines.d2nn.policies import D2NNPolicy
+from sb3_modec.baselines.drnet.policies import DRNetPolicy
 from sb3_modec.baselines.dsnet.policies import DSNetPolicy
 from sb3_modec.baselines.rlaa.policies import RLAAPolicy
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.baseline_graphs import gate_graph, logits_graph, mlp_actor_graph
 from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
 from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE
+from sb3_modec.runtime.drnet import STEM_FILE, used_edges
+from sb3_modec.runtime.drnet_graphs import cell_file, cell_graph, pattern_key, stem_graph
 from sb3_modec.runtime.export import (
     DEFAULT_STATES,
+    MAX_TEMPLATES,
     actor_arrays,
     check_box_actions,
     check_observations,
+    linear_arrays,
     mlp_arrays,
     output_folder,
     sample_states,
     write_manifest,
     write_masked_actor,
 )
-from sb3_modec.runtime.graphs import WeightLayout, save_checked
+from sb3_modec.runtime.graphs import WEIGHTS_FILE, WeightLayout, save_checked
 from sb3_modec.runtime.load import load_runtime
 from sb3_modec.runtime.masked_actor import mask_key
 
 #: The policy class of each method with a baseline runtime, by the manifest's method name
-BASELINE_POLICIES = {"dsnet": DSNetPolicy, "rlaa": RLAAPolicy, "d2nn": D2NNPolicy}
+BASELINE_POLICIES = {"dsnet": DSNetPolicy, "rlaa": RLAAPolicy, "d2nn": D2NNPolicy, "drnet": DRNetPolicy}
 #: A baseline's policy (a key's class of :data:`BASELINE_POLICIES`)
-BaselinePolicy = Union[BudgetedPolicy, D2NNPolicy]
+BaselinePolicy = Union[BudgetedPolicy, D2NNPolicy, DRNetPolicy]
 
 
 @dataclass(frozen=True)
@@ -131,14 +139,83 @@ def control_masks(policy: D2NNPolicy, states: np.ndarray, tasks: np.ndarray) -> 
     return Counter(mask_key(mask) for mask in masks.cpu().numpy())
 
 
-def export_d2nn(policy: D2NNPolicy, folder: Path, states: tuple[np.ndarray, np.ndarray], max_masks: int) -> int:
+def export_d2nn(
+    policy: D2NNPolicy, folder: Path, states: tuple[np.ndarray, np.ndarray], max_masks: int, max_templates: int
+) -> int:
     """Write a D2NN folder (see the module docstring); return the number of graphs."""
     layout = WeightLayout(actor_arrays(policy.actor, policy.action_space))  # type: ignore[arg-type]
-    content = write_masked_actor(policy, folder, layout, control_masks(policy, *states), max_masks)
+    content = write_masked_actor(policy, folder, layout, control_masks(policy, *states), max_masks, max_templates)
     layers = mlp_arrays(policy.control_nodes.net)
     save_checked(logits_graph(layers, content["observation_dim"], content["num_tasks"]), str(folder / CONTROL_NODES_FILE))
     write_manifest(folder, dict(method="d2nn", **content, num_budgets=policy.num_budgets, target_budget=policy.target_budget))
     return 2 + len(content["templates"])
+
+
+def drnet_patterns(policy: DRNetPolicy, states: np.ndarray, tasks: np.ndarray) -> Counter:
+    """How often each (cell, used-edge pattern) occurs in DRNet's deterministic pass over the states."""
+    net = policy.actor.net
+    obs = {"observation": th.as_tensor(states).to(policy.device), "task": th.as_tensor(tasks).to(policy.device)}
+    with th.no_grad():
+        gates = policy.actor.gated_params(obs, "deterministic")[2].cpu().numpy() > 0.5  # (B, C, E)
+    counter: Counter = Counter()
+    for sample in gates:
+        for cell, cell_gates in enumerate(sample):
+            counter[(cell, pattern_key(used_edges(cell_gates, net.edge_sources, net.edge_targets)))] += 1
+    return counter
+
+
+def export_drnet(policy: DRNetPolicy, folder: Path, states: tuple[np.ndarray, np.ndarray], max_sessions: int) -> int:
+    """Write a DRNet folder (see the module docstring); return the number of graphs."""
+    net, dims = policy.actor.net, _dims(policy)
+    arrays: dict[str, np.ndarray] = {}
+    arrays["stem.w"], arrays["stem.b"] = linear_arrays(net.stem)
+    for cell in range(net.num_cells):
+        for index, (weight, bias) in enumerate(mlp_arrays(net.gates[cell])):
+            arrays[f"cell{cell}.gate{index}.w"], arrays[f"cell{cell}.gate{index}.b"] = weight, bias
+        arrays[f"cell{cell}.node.w"] = net.node_weights[cell].detach().cpu().numpy()  # (P, W, W): x @ W, as addmm
+        arrays[f"cell{cell}.node.b"] = net.node_biases[cell].detach().cpu().numpy()
+    arrays["mu.w"], arrays["mu.b"] = linear_arrays(policy.actor.mu)
+    arrays["low"] = np.asarray(policy.action_space.low, np.float32)  # type: ignore[union-attr]
+    arrays["high"] = np.asarray(policy.action_space.high, np.float32)  # type: ignore[union-attr]
+    layout = WeightLayout(arrays)
+    layout.write(str(folder / WEIGHTS_FILE))
+    gate_layers = len(mlp_arrays(net.gates[0]))
+    observation_dim, num_tasks = int(dims["observation_dim"]), int(dims["num_tasks"])  # type: ignore[call-overload]
+    save_checked(stem_graph(layout, observation_dim, num_tasks, gate_layers), str(folder / STEM_FILE))
+    frequent = drnet_patterns(policy, *states)
+    full = pattern_key([True] * net.num_edges)
+    for cell in range(net.num_cells):
+        frequent[(cell, full)] += 1  # the full-capacity path
+    sessions = [pair for pair, _ in frequent.most_common(max_sessions)]
+    tails = ("gate", "head") if net.num_cells > 1 else ("head",)
+    edges = (net.edge_sources, net.edge_targets)
+    generic = {tail: cell_file(None, tail) for tail in tails}
+    for tail, name in generic.items():
+        save_checked(cell_graph(layout, *edges, None, tail, gate_layers), str(folder / name))
+    templates = {}
+    for pattern in sorted({key for _, key in sessions}):
+        templates[pattern] = {tail: cell_file(pattern, tail) for tail in tails}
+        for tail, name in templates[pattern].items():
+            used = [bit == "1" for bit in pattern]
+            onnx.save(cell_graph(layout, *edges, used, tail, gate_layers), str(folder / name))
+    write_manifest(
+        folder,
+        dict(
+            method="drnet",
+            **dims,
+            target_budget=policy.target_budget,
+            num_cells=net.num_cells,
+            node_width=net.node_width,
+            edge_sources=list(net.edge_sources),
+            edge_targets=list(net.edge_targets),
+            gate_layers=gate_layers,
+            weights={name: [offset, list(shape)] for name, (offset, shape) in layout.entries.items()},
+            templates=templates,
+            generic=generic,
+            sessions=[list(pair) for pair in sessions],
+        ),
+    )
+    return 1 + len(generic) + sum(len(names) for names in templates.values())
 
 
 def export_baseline(
@@ -147,6 +224,7 @@ def export_baseline(
     states: Optional[tuple[np.ndarray, np.ndarray]] = None,
     num_states: int = DEFAULT_STATES,
     max_masks: int = 256,
+    max_templates: int = MAX_TEMPLATES,
     check: int = 64,
     seed: int = 0,
 ) -> BaselineExportReport:
@@ -160,7 +238,9 @@ def export_baseline(
         configurations all get a session), else ``num_states`` sampled ones
         (:func:`~sb3_modec.runtime.export.sample_states`)
     :param num_states: Number of sampled states when ``states`` is ``None``
-    :param max_masks: At most this many of D2NN's masks (the most frequent) get a session at load
+    :param max_masks: At most this many of D2NN's masks, or DRNet's (cell, pattern) pairs (the most frequent), get
+        a session at load (DRNet gets templates for those pairs' patterns only: another runs its generic cell)
+    :param max_templates: D2NN's count-pattern templates as MoDeC's (:func:`~sb3_modec.runtime.export.export_runtime`)
     :param check: Random observations (and K) on which the runtime is compared with ``predict`` (0: no check)
     :param seed: Seed of the sampled and the check observations
     """
@@ -170,7 +250,11 @@ def export_baseline(
     if isinstance(policy, BudgetedPolicy):
         graphs = export_budgeted(policy, folder)
     else:
-        graphs = export_d2nn(policy, folder, sample_states(policy, num_states, seed) if states is None else states, max_masks)
+        states = sample_states(policy, num_states, seed) if states is None else states
+        if isinstance(policy, D2NNPolicy):
+            graphs = export_d2nn(policy, folder, states, max_masks, max_templates)
+        else:
+            graphs = export_drnet(policy, folder, states, max_masks)
     max_error = float("nan")
     if check > 0:
         max_error = check_baseline_runtime(policy, load_runtime(folder), check, seed)

@@ -84,6 +84,10 @@ class D2NNRuntime(MaskedActorRuntime):
         self._write_inputs(*self._inputs(observation, task))
         return self._choose()
 
+    def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
+        """Build the session of the mask the control nodes keep on one state (if its pattern has a template)."""
+        return self.prepare([self.choose(observation, task)], skip_missing=True)
+
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """The deployed pass: the control nodes' mask, then only its modules (K is only checked)."""
         check_budget(k, self.num_budgets)

@@ -8,6 +8,7 @@ from typing import Any, Union
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.budgeted import BudgetedRuntime
 from sb3_modec.runtime.d2nn import D2NNRuntime
+from sb3_modec.runtime.drnet import DRNetRuntime
 from sb3_modec.runtime.manifest import manifest_method, read_manifest
 from sb3_modec.runtime.runtime import ModularRuntime
 
@@ -17,6 +18,7 @@ RUNTIMES: dict[str, type[StepRuntime]] = {
     "dsnet": BudgetedRuntime,
     "rlaa": BudgetedRuntime,
     "d2nn": D2NNRuntime,
+    "drnet": DRNetRuntime,
 }
 
 
