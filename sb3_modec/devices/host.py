@@ -75,8 +75,9 @@ class RuntimeHostDevice(HostDevice):
     The host CPU timing the *deployment runtime* (:mod:`sb3_modec.runtime`, ONNX Runtime) instead of the eager pass.
 
     The device only measures (wall clock, as :class:`HostDevice`); it tells the evaluation which pass to give it:
-    passes built for a device whose :attr:`runs_runtime` is true (``sb3_modec.evaluation.methods.make_pass``) run the
-    exported graphs on ONNX Runtime with :attr:`threads` intra-op threads, the full net's column included.
+    passes built for a device whose :attr:`runs_runtime` is true (``sb3_modec.evaluation.methods.make_pass`` for
+    MoDeC, ``sb3_modec.evaluation.baseline_methods.make_baseline_pass`` for the baselines) run the exported graphs on
+    ONNX Runtime with :attr:`threads` intra-op threads, the full net's column included.
 
     :param threads: ONNX Runtime intra-op threads of the runtime the evaluation builds for this device
     :param repeats: run the pass this many times per :meth:`latency_ms` call and return the median

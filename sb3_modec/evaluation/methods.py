@@ -5,8 +5,9 @@ A method is a MoDeC policy run with one selector (:class:`Method`), or a baselin
 evaluation the same interface (:class:`EvaluationMethod`). A MoDeC method's inference pass (:class:`PolicyPass`:
 the selector, then the masked actor, on a batch-1 observation;
 :class:`~sb3_modec.evaluation.runtime_pass.RuntimePass` on the deployment runtime for ``host:onnx``, see
-:func:`make_pass`) is what a device times or models; the method's device adapter pi_da is fitted on (K, latency)
-samples of that pass over many env states (:func:`calibrate_method`).
+:func:`make_pass`; a baseline's on its own runtime, :class:`~sb3_modec.evaluation.runtime_pass.BaselineRuntimePass`)
+is what a device times or models; the method's device adapter pi_da is fitted on (K, latency) samples of that pass
+over many env states (:func:`calibrate_method`).
 """
 
 from __future__ import annotations
