@@ -9,6 +9,7 @@ pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip instal
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
 
 from budgeted_helpers import SMALL_POLICY
+from test_runtime import run_on_board
 
 from sb3_modec import make_modec_env
 from sb3_modec.baselines import D2NN, RLAA, DRNet, DSNet
@@ -199,3 +200,21 @@ def test_drnet_runtime_matches_predict_and_the_gates(drnet):
     assert generic.misses == 8 * runtime.num_cells
     with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
         runtime.act(obs["observation"], obs["task"], 17)
+
+
+def assert_runs_on_a_board(model, folder, tmp_path) -> None:
+    """On a board (numpy and onnxruntime only), the export runs as ``predict`` does."""
+    observations = env_observations(8)
+    actions, loaded = run_on_board(folder, observations, tmp_path)
+    assert loaded == []
+    expected = np.stack([model.predict(obs, deterministic=True)[0] for obs in observations])
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
+
+
+def test_budgeted_runtime_runs_without_torch_gymnasium_or_sb3(budgeted, tmp_path):
+    assert_runs_on_a_board(*budgeted, tmp_path)
+
+
+def test_per_condition_runtimes_run_without_torch_gymnasium_or_sb3(d2nn, drnet, tmp_path):
+    assert_runs_on_a_board(*d2nn, tmp_path / "d2nn")
+    assert_runs_on_a_board(*drnet, tmp_path / "drnet")

@@ -171,8 +171,8 @@ class Block(importlib.abc.MetaPathFinder):
         return None
 sys.meta_path.insert(0, Block())
 import numpy as np
-from sb3_modec.runtime import ModularRuntime
-runtime = ModularRuntime(sys.argv[1])
+from sb3_modec.runtime import load_runtime
+runtime = load_runtime(sys.argv[1])
 data = json.load(open(sys.argv[2]))
 actions = [runtime.act(np.array(o), np.array(t), k).tolist() for o, t, k in zip(data["obs"], data["task"], data["k"])]
 loaded = sorted(name for name in sys.modules if name.split(".")[0] in ("torch", "gymnasium", "stable_baselines3"))
@@ -180,19 +180,21 @@ print(json.dumps({"actions": actions, "loaded": loaded}))
 """
 
 
-def test_runtime_runs_without_torch_gymnasium_or_sb3(model, exported, tmp_path):
-    observations = env_observations(8)
+def run_on_board(folder: Path, observations: list[dict[str, np.ndarray]], tmp_path: Path) -> tuple[np.ndarray, list]:
+    """An export's runtime actions on the observations in a subprocess that cannot import torch, gymnasium, SB3 or
+    onnx (a board with numpy and onnxruntime), and the blocked packages it loaded anyway."""
     data = {
         "obs": [obs["observation"].tolist() for obs in observations],
         "task": [obs["task"].tolist() for obs in observations],
         "k": [int(obs["budget"][0]) for obs in observations],
     }
+    tmp_path.mkdir(parents=True, exist_ok=True)
     (tmp_path / "inputs.json").write_text(json.dumps(data))
     script = tmp_path / "board.py"
     script.write_text(BLOCKED_IMPORT)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     result = subprocess.run(
-        [sys.executable, "-W", "ignore", str(script), str(exported), str(tmp_path / "inputs.json")],
+        [sys.executable, "-W", "ignore", str(script), str(folder), str(tmp_path / "inputs.json")],
         capture_output=True,
         text=True,
         env=env,
@@ -201,10 +203,16 @@ def test_runtime_runs_without_torch_gymnasium_or_sb3(model, exported, tmp_path):
     )
     assert result.returncode == 0, result.stderr
     output = json.loads(result.stdout.strip().splitlines()[-1])
-    assert output["loaded"] == []
+    return np.array(output["actions"]), output["loaded"]
+
+
+def test_runtime_runs_without_torch_gymnasium_or_sb3(model, exported, tmp_path):
+    observations = env_observations(8)
+    actions, loaded = run_on_board(exported, observations, tmp_path)
+    assert loaded == []
     model.policy.set_selector("ms")
     expected = np.stack([model.predict(obs, deterministic=True)[0] for obs in observations])
-    np.testing.assert_allclose(np.array(output["actions"]), expected, atol=1e-5)
+    np.testing.assert_allclose(actions, expected, atol=1e-5)
 
 
 def test_latency_falls_with_k_and_no_first_call_stall(tmp_path):
