@@ -9,6 +9,12 @@ only the selected modules), :class:`BudgetedRuntime` (DS-Net, RL-AA: the gate, t
 the gates, then only the active paths).
 Importing this package imports neither torch, gymnasium nor Stable-Baselines3, so it runs on a board with
 ``pip install numpy onnxruntime`` and this package's files.
+
+Layout: what runs on the board (numpy + onnxruntime): ``base`` (:class:`StepRuntime`, the step's buffers),
+``sessions`` (bound, warmed sessions), ``manifest``, ``load``, ``masked_actor`` (the soft-modular actor's mask
+sessions), ``runtime`` (MoDeC), ``budgeted``, ``d2nn``, ``drnet``; what writes the folders (onnx; the ``export``
+modules also torch): ``graphs`` (MoDeC's and D2NN's actor), ``baseline_graphs``, ``drnet_graphs``, ``export``,
+``baseline_export``.
 """
 
 from sb3_modec.runtime.base import StepRuntime

@@ -1,7 +1,8 @@
 """
 The deployment runtime of the one-model baselines (DS-Net, RL-AA): the gate, then the chosen configuration's graph.
 
-One step is two ONNX Runtime calls, as MoDeC's is a selector and an actor graph:
+One step is two ONNX Runtime calls (MoDeC's is its selector, in numpy by default, measured within noise of its ONNX
+graph, then one actor session):
 
 * the **gate** (``gate.onnx``, :func:`~sb3_modec.runtime.baseline_graphs.gate_graph`): DS-Net's width gate or
   RL-AA's high-level policy on ``(state, task, K / N)``; the configurations over the budget K are masked out and the
@@ -9,7 +10,8 @@ One step is two ONNX Runtime calls, as MoDeC's is a selector and an actor graph:
   ``predict(obs, deterministic=True)`` runs with the policy's default selector ``"gate"``);
 * the **configuration** (``configuration_<i>.onnx``, :func:`~sb3_modec.runtime.baseline_graphs.mlp_actor_graph`):
   only that configuration's computation, DS-Net's MLP at the chosen width (its weights sliced once at export: a
-  graph per width holds its own slice, so no weights are gathered at run time) or RL-AA's chosen actor, then the
+  graph per width holds its own slice, so no weights are gathered at run time: about 3.2x the full net's weights
+  for the 8 default widths, each about ratio^2 of them) or RL-AA's chosen actor, then the
   deterministic action head (the mean's rows of the output layer only; the log std does not act).
 
 Every session is built and run when the runtime loads (C + 1 sessions, C configurations), bound once to the step's
