@@ -5,8 +5,9 @@ A method is a MoDeC policy run with one selector (:class:`Method`), or a baselin
 evaluation the same interface (:class:`EvaluationMethod`). A MoDeC method's inference pass (:class:`PolicyPass`:
 the selector, then the masked actor, on a batch-1 observation;
 :class:`~sb3_modec.evaluation.runtime_pass.RuntimePass` on the deployment runtime for ``host:onnx``, see
-:func:`make_pass`) is what a device times or models; the method's device adapter pi_da is fitted on (K, latency)
-samples of that pass over many env states (:func:`calibrate_method`).
+:func:`make_pass`; a baseline's on its own runtime, :class:`~sb3_modec.evaluation.runtime_pass.BaselineRuntimePass`)
+is what a device times or models; the method's device adapter pi_da is fitted on (K, latency) samples of that pass
+over many env states (:func:`calibrate_method`).
 """
 
 from __future__ import annotations
@@ -261,7 +262,8 @@ def calibrate_method(
     :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
     """
     with method.using():
-        on_runtime = isinstance(method, Method) and getattr(device, "runs_runtime", False)
+        runtime_device = bool(getattr(device, "runs_runtime", False))
+        on_runtime = isinstance(method, Method) and runtime_device
         if on_runtime:  # export on the states the policy visits
             from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_masks
 
@@ -272,6 +274,10 @@ def calibrate_method(
         if on_runtime:  # sessions for every calibration pass before any is timed, as a deployment builds them at load
             prepare_masks(method.policy, runtime, states)
         factories = [method.pass_factory(state, device) for state in states]
+        if runtime_device and not on_runtime:  # a baseline: its runtime exported on these states, every session built
+            from sb3_modec.evaluation.runtime_pass import prepare_baseline_runtime
+
+            prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states)
         samples = collect_latency_samples(
             device, factories, range(1, method.total_modules + 1), samples_per_k, label_by_budget=method.label_by_budget
         )
