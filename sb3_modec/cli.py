@@ -226,8 +226,17 @@ def env_states(env_id: str, num_modules: int, count: int, seed: int) -> tuple[np
 
 def compare(args: argparse.Namespace) -> None:
     """Train an experiment's methods x seeds as Ray Tune trials, evaluate them and write the tables over seeds."""
-    from sb3_modec.compare import run_comparison  # imports Ray (the compare extra) only for this command
+    from sb3_modec.compare import run_comparison, train_comparison  # imports Ray (the compare extra) only here
 
+    if args.train_only:
+        _, folder, outcome = train_comparison(args.experiment, args.output, args.address, max_failures=args.max_failures)
+        print(
+            f"Trials in {folder / 'trials'}: {len(outcome.finished)} finished ({len(outcome.trained)} trained now, "
+            f"{outcome.wall_s:.0f} s), {len(outcome.failed)} failed; rerun without --train-only to evaluate"
+        )
+        if outcome.failed:
+            raise ValueError(f"{len(outcome.failed)} trials failed for good: {', '.join(outcome.failed)}")
+        return
     run = run_comparison(
         args.experiment, args.output, address=args.address, max_failures=args.max_failures, command=args.command_line
     )
@@ -340,6 +349,9 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     compare_parser.add_argument("--output", help="output folder (default: comparisons/<experiment name>)")
     compare_parser.add_argument("--address", help="address of an existing Ray cluster (default: a local Ray)")
     compare_parser.add_argument("--max-failures", type=int, default=1, help="retries of a failed trial")
+    compare_parser.add_argument(
+        "--train-only", action="store_true", help="train the unfinished trials, do not evaluate (a rerun evaluates)"
+    )
     compare_parser.set_defaults(func=compare)
 
     args = parser.parse_args(argv)

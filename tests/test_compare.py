@@ -1,15 +1,21 @@
 """The comparison runner: a tiny experiment end to end through Ray, a rerun that trains nothing, bad files."""
 
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
 pytest.importorskip("ray")
 
-from sb3_modec.compare import load_experiment, run_comparison
+from sb3_modec.compare import load_experiment, run_comparison, train_comparison
+from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins
+from sb3_modec.evaluation.episodes import EpisodeStats
+from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
 
-ZOO_CONFIG = Path(__file__).parents[1] / "zoo_configs" / "modec.yml"
+ZOO_CONFIGS = Path(__file__).parents[1] / "zoo_configs"
+ZOO_CONFIG = ZOO_CONFIGS / "modec.yml"
 TINY = {
     "pretrain_steps": 60,
     "joint_steps": 30,
@@ -17,6 +23,8 @@ TINY = {
     "learning_starts": 40,
     "policy_kwargs": "dict(module_width=16, routing_width=16, net_arch=[32, 32], ims_arch=[32], ms_arch=[16])",
 }
+TINY_D2NN = {"learning_starts": 40, "policy_kwargs": "dict(module_width=32, routing_width=16, net_arch=[32, 32])"}
+TINY_DSNET = {"learning_starts": 40, "policy_kwargs": "dict(actor_arch=[128, 128], net_arch=[32, 32], gate_arch=[16])"}
 
 
 def write_experiment(folder: Path, **changes) -> Path:
@@ -30,17 +38,14 @@ def write_experiment(folder: Path, **changes) -> Path:
         "episodes": 2,
         "methods": {
             "MoDeC": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY},
-            "MoDeC-O": {
-                "algo": "modec",
-                "config": str(ZOO_CONFIG),
-                "hyperparams": {**TINY, "kd_weight": 0.0, "ms_rl_weight": 1.0},
-            },
             "random modules": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY, "selector": "random"},
+            "DS-Net": {"algo": "dsnet", "config": str(ZOO_CONFIGS / "dsnet.yml"), "hyperparams": TINY_DSNET},
+            "D2NN": {"algo": "d2nn", "config": str(ZOO_CONFIGS / "d2nn.yml"), "hyperparams": TINY_D2NN, "targets": [8, 16]},
         },
         **changes,
     }
     path = folder / "tiny.yml"
-    path.write_text(yaml.safe_dump(experiment))
+    path.write_text(yaml.safe_dump(experiment, sort_keys=False))
     return path
 
 
@@ -48,22 +53,77 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     path = write_experiment(tmp_path)
     output = tmp_path / "out"
     first = run_comparison(path, output, num_cpus=1, verbose=0)
-    # MoDeC and "random modules" share one training recipe: two trials for three methods
-    assert sorted(first.trials.trained) == sorted(first.trials.finished) and len(first.trials.finished) == 2
+    # MoDeC and "random modules" share one training recipe, D2NN trains one model per target: 4 trials, 4 methods
+    assert sorted(first.trials.trained) == sorted(first.trials.finished) and len(first.trials.finished) == 4
     assert not first.trials.failed
+    assert sum("d2nn-target" in name for name in first.trials.finished) == 2
     report = first.report.read_text()
     assert "| Device | Constraint | MoDeC: Success" in report and "orin (simulated)" in report
-    results = yaml.safe_load(first.results.read_text())  # JSON is YAML
-    assert len(results["aggregated"]) == 2 * 3  # 2 budgets x 3 methods on one device
+    assert "D2NN: Success" in report and "DS-Net: Success" in report
+    results = json.loads(first.results.read_text())
+    assert len(results["aggregated"]) == 2 * 4  # 2 budgets x 4 methods on one device
     assert set(results["per_seed"]) == {"0"}
     assert list(output.glob("success_vs_budget_*.png"))
+    # D2NN is one per-condition method over the seed's two models: each cell ran one of them, or none fits
+    (seed,) = results["per_seed"].values()
+    assert {c["target_budget"] for c in seed["calibrations"] if c["method"] == "D2NN"} == {8, 16}
+    for cell in (cell for cell in results["aggregated"] if cell["method"] == "D2NN"):
+        ran = cell["models"].get("0")
+        assert (ran in {"target_budget=8", "target_budget=16"} and cell["missing"] is None) or (
+            ran is None and cell["missing"] == NO_MODEL and cell["success_mean"] is None
+        )
 
     second = run_comparison(path, output, num_cpus=1, verbose=0, command="python -m sb3_modec compare tiny.yml")
     assert second.trials.trained == [] and sorted(second.trials.finished) == sorted(first.trials.finished)
-    rerun = yaml.safe_load(second.results.read_text())
+    rerun = json.loads(second.results.read_text())
     assert rerun["aggregated"] == results["aggregated"]
     assert rerun["command"] == "python -m sb3_modec compare tiny.yml"
     assert "Command: `python -m sb3_modec compare tiny.yml`" in second.report.read_text()
+    _, _, outcome = train_comparison(path, output, num_cpus=1, verbose=0)  # --train-only: nothing left to train
+    assert outcome.trained == [] and len(outcome.finished) == 4
+
+
+def synthetic_results(seed: int, d2nn_cells: dict[float, tuple]) -> ConstrainedResults:
+    """One seed's results on one device: MoDeC succeeds 50% everywhere, D2NN as given per budget."""
+    cells = []
+    for budget, d2nn in d2nn_cells.items():
+        modec = EpisodeStats(np.array([True, False]), np.array([1.0, 0.0]))
+        cells.append(CellResult("orin", budget, "MoDeC", modec, steps=10))
+        stats = None if d2nn[0] is None else EpisodeStats(np.arange(2) < d2nn[0], np.zeros(2))
+        cells.append(CellResult("orin", budget, "D2NN", stats, steps=10, model=d2nn[1], note=d2nn[2]))
+    budgets = list(d2nn_cells)
+    return ConstrainedResults(["MoDeC", "D2NN"], {"orin": "orin"}, {"orin": budgets}, {"orin": True}, cells)
+
+
+def test_cells_a_seed_could_not_run_are_reported_not_filled_in(tmp_path):
+    path = write_experiment(
+        tmp_path,
+        methods={
+            "MoDeC": {"algo": "modec", "config": str(ZOO_CONFIG)},
+            "D2NN": {"algo": "d2nn", "config": str(ZOO_CONFIGS / "d2nn.yml"), "targets": [5, 16]},
+        },
+    )
+    experiment = load_experiment(path)
+    per_seed = {  # budget 1: no model in either seed; 2: no model in seed 1 only; 3: both ran (D2NN 100% > 50%)
+        0: synthetic_results(0, {1.0: (None, None, NO_MODEL), 2.0: (2, "target_budget=5", None), 3.0: (2, "t16", None)}),
+        1: synthetic_results(1, {1.0: (None, None, NO_MODEL), 2.0: (None, None, NO_MODEL), 3.0: (2, "t16", None)}),
+    }
+    cells = {cell.budget_ms: cell for cell in aggregate(experiment, per_seed) if cell.method == "D2NN"}
+    assert cells[1.0].missing == NO_MODEL and cells[2.0].missing == "no model (seeds [1])" and cells[3.0].missing is None
+    assert cells[2.0].to_dict()["success_mean"] is None and cells[2.0].to_dict()["models"] == {"0": "target_budget=5"}
+    table = aggregate_table(experiment, aggregate(experiment, per_seed))
+    assert "| no model | no model | no model |" in table and "no model (seeds [1])" in table
+    # MoDeC's rows: D2NN cannot run 1 (no seed) nor 2 (not every seed), so MoDeC wins them; it loses 3 (50% < 100%)
+    assert reference_wins(experiment, aggregate(experiment, per_seed)) == (2, 3, [("orin", 3.0)])
+    # a seed with no D2NN model at all (its trials failed) is "not trained", not left out of the mean
+    del per_seed[1].methods[1]
+    assert next(c for c in aggregate(experiment, per_seed) if c.method == "D2NN" and c.budget_ms == 3.0).missing == (
+        "not trained (seeds [1])"
+    )
+
+
+D2NN = str(ZOO_CONFIGS / "d2nn.yml")
+DSNET = str(ZOO_CONFIGS / "dsnet.yml")
 
 
 @pytest.mark.parametrize(
@@ -76,6 +136,22 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
         ({"devices": ["not_a_board"]}, "unknown device"),
         ({"methods": {"X": {"algo": "modec", "config": "missing.yml"}}}, "not found"),
         ({"methods": {"X": {"algo": "modec", "config": str(ZOO_CONFIG), "selector": "best"}}}, "unknown selector"),
+        ({"methods": {"X": {"algo": "dsnet", "config": DSNET, "selector": "ims"}}}, "selector applies to modec"),
+        ({"methods": {"X": {"algo": "dsnet", "config": DSNET, "targets": [4]}}}, "targets apply to the per-condition"),
+        ({"methods": {"X": {"algo": "d2nn", "config": D2NN}}}, "is per-condition: give its condition grid as targets"),
+        ({"methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": [5, 17]}}}, r"target 17 must be .* in 1\.\.16"),
+        ({"methods": {"X": {"algo": "drnet", "config": D2NN, "targets": [0]}}}, r"target 0 must be .* in 1\.\.16"),
+        ({"methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": []}}}, "targets must be a non-empty list"),
+        ({"methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": [8, 8]}}}, "targets repeat"),
+        (
+            {"methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": [8], "hyperparams": {"target_budget": 8}}}},
+            "not target_budget in hyperparams",
+        ),
+        (
+            {"env": "sb3_modec/MetaWorld-MT1-v0", "methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": [8]}}},
+            "has no entry for sb3_modec/MetaWorld-MT1-v0",
+        ),
+        ({"devices": ["host:onnx"]}, "time the deployment runtime"),
     ],
 )
 def test_malformed_experiment_fails_before_any_trial(tmp_path, changes, message):

@@ -10,26 +10,32 @@ every other seed, so that all seeds' cells line up.
 
 Aggregation: per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval
 of that mean (Student t over the seeds' success rates), FLOPs and violation rate are means over seeds. A cell that
-is infeasible for some seed (below what K = 1 needs on its calibration) is shown as infeasible.
+some seed could not run is not filled in with the other seeds' numbers: it shows why (``-``: the budget is below
+what K = 1 needs on that seed's calibration; ``no model``: no per-condition model of that seed fits the budget;
+``not trained``: the seed's trials of the method failed), with the seeds when only some of them are concerned.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import shutil
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 from scipy import stats
 
-from sb3_modec.compare.experiment import Experiment
+from sb3_modec.compare.experiment import Experiment, slug
 from sb3_modec.compare.trials import MODEL_FILE, TrialSpec
 from sb3_modec.evaluation.constrained import evaluate_constrained
-from sb3_modec.evaluation.methods import Method
-from sb3_modec.evaluation.models import load_model
+from sb3_modec.evaluation.methods import EvaluationMethod, Method
+from sb3_modec.evaluation.models import load_methods
 from sb3_modec.evaluation.report import MISSING, format_budget, format_flops
-from sb3_modec.evaluation.results import ConstrainedResults
+from sb3_modec.evaluation.results import NO_MODEL, ConstrainedResults
+
+#: A cell a seed could not run because the method has no model of that seed (its trials failed)
+NOT_TRAINED = "not trained"
 
 
 @dataclass(frozen=True)
@@ -45,6 +51,9 @@ class AggregateCell:
     :param mean_flops: Mean multiply-adds of each such seed's steps
     :param mean_latency_ms: Mean step latency of each such seed
     :param infeasible_seeds: Seeds for which the budget was below what K = 1 needs
+    :param no_model_seeds: Seeds none of whose per-condition models fits the budget
+    :param untrained_seeds: Evaluated seeds without a model of the method (its trials failed)
+    :param models: Seed -> the per-condition model that ran the cell (``"target_budget=16"``)
     """
 
     device: str
@@ -55,6 +64,9 @@ class AggregateCell:
     mean_flops: list[float]
     mean_latency_ms: list[float]
     infeasible_seeds: list[int]
+    no_model_seeds: list[int] = field(default_factory=list)
+    untrained_seeds: list[int] = field(default_factory=list)
+    models: dict[int, str] = field(default_factory=dict)
 
     @property
     def success_mean(self) -> float:
@@ -68,6 +80,20 @@ class AggregateCell:
             return float("nan")
         return float(stats.t.ppf(0.975, n - 1) * np.std(self.success_rates, ddof=1) / math.sqrt(n))
 
+    @property
+    def missing(self) -> Optional[str]:
+        """
+        Why the cell is not filled in (``None``: every evaluated seed ran it): ``-``, ``no model`` or ``not trained``
+        when no seed ran it for that one reason, else each reason with its seeds (``no model (seeds [2])``).
+        """
+        why = ((MISSING, self.infeasible_seeds), (NO_MODEL, self.no_model_seeds), (NOT_TRAINED, self.untrained_seeds))
+        reasons = [(text, seeds) for text, seeds in why if seeds]
+        if not reasons:
+            return None
+        if len(reasons) == 1 and not self.success_rates:
+            return reasons[0][0]
+        return "; ".join(f"{text} (seeds {seeds})" for text, seeds in reasons)
+
     def to_dict(self) -> dict[str, Any]:
         def clean(value: float) -> Optional[float]:
             return None if math.isnan(value) else value
@@ -76,32 +102,61 @@ class AggregateCell:
             "device": self.device,
             "budget_ms": self.budget_ms,
             "method": self.method,
-            "success_mean": clean(self.success_mean),
-            "success_ci95_over_seeds": clean(self.success_ci95),
+            "missing": self.missing,
+            "success_mean": None if self.missing else clean(self.success_mean),
+            "success_ci95_over_seeds": None if self.missing else clean(self.success_ci95),
             "success_rates": self.success_rates,
             "violation_rates": self.violation_rates,
             "mean_flops": self.mean_flops,
             "mean_latency_ms": self.mean_latency_ms,
             "infeasible_seeds": self.infeasible_seeds,
+            "no_model_seeds": self.no_model_seeds,
+            "untrained_seeds": self.untrained_seeds,
+            "models": {str(seed): model for seed, model in self.models.items()},
         }
 
 
-def load_models(experiment: Experiment, finished: dict[str, TrialSpec], seed: int) -> list[Method]:
-    """The evaluation methods of one seed: each method's model of that seed, with the method's selector."""
-    methods = []
+def load_models(experiment: Experiment, finished: dict[str, TrialSpec], seed: int, output: Path) -> list[EvaluationMethod]:
+    """
+    The evaluation methods of one seed, each through :func:`~sb3_modec.evaluation.models.load_methods` (the
+    ``evaluate`` command's loader): a MoDeC model with the method's selector, a DS-Net / RL-AA model, and for a
+    per-condition method (D2NN, DRNet) the directory ``output/models/<method>/seed<seed>/`` of links to that seed's
+    per-target models (one :class:`~sb3_modec.evaluation.baseline_methods.PerConditionMethod`; the targets whose
+    trial failed are left out, so the cells only they would fit are ``no model``). A method with no finished model
+    for the seed is left out.
+    """
+    methods: list[EvaluationMethod] = []
     for spec in experiment.methods:
-        trial = finished.get(experiment.trial_name(spec.training, seed))
-        if trial is not None:
-            methods.append(Method(spec.name, load_model(str(Path(trial.folder) / MODEL_FILE)).policy, spec.selector))
+        models = {
+            training.target: Path(finished[name].folder) / MODEL_FILE
+            for training in spec.trainings
+            if (name := experiment.trial_name(training, seed)) in finished
+        }
+        if not models:
+            continue
+        if not spec.per_condition:
+            (loaded,) = load_methods(spec.name, str(models[None]), selectors=[spec.selector])
+            methods.append(replace(loaded, name=spec.name) if isinstance(loaded, Method) else loaded)
+            continue
+        folder = output / "models" / slug(spec.name) / f"seed{seed}"
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        for target, model in models.items():
+            (folder / f"target{target}.zip").symlink_to(model.resolve())
+        methods += load_methods(spec.name, str(folder))
     return methods
 
 
-def evaluate_seeds(experiment: Experiment, finished: dict[str, TrialSpec], progress_bar: bool = True) -> dict[int, Any]:
+def evaluate_seeds(
+    experiment: Experiment, finished: dict[str, TrialSpec], output: Path, progress_bar: bool = True
+) -> dict[int, Any]:
     """
     Evaluate every seed's models (see the module docstring); seeds whose reference model failed are left out.
 
     :param experiment: The experiment
     :param finished: The finished trials, by name
+    :param output: The comparison's output folder (the per-condition methods' model directories go there)
     :param progress_bar: Show the evaluation's progress bars
     :return: Seed -> :class:`~sb3_modec.evaluation.results.ConstrainedResults`
     """
@@ -111,7 +166,7 @@ def evaluate_seeds(experiment: Experiment, finished: dict[str, TrialSpec], progr
     budgets: Any = experiment.budgets
     names = {load_device(spec).label: load_device(spec).name for spec in experiment.devices}
     for seed in experiment.seeds:
-        methods = load_models(experiment, finished, seed)
+        methods = load_models(experiment, finished, seed, output)
         reference = [method for method in methods if method.name == experiment.reference]
         if not reference:
             continue
@@ -142,18 +197,22 @@ def aggregate(experiment: Experiment, per_seed: dict[int, ConstrainedResults]) -
         for budget in budgets:
             for method in (spec.name for spec in experiment.methods):
                 values: dict[str, list[float]] = {"success": [], "violation": [], "flops": [], "latency": []}
-                infeasible = []
+                seeds: dict[str, list[int]] = {"infeasible": [], "no model": [], "untrained": []}
+                models = {}
                 for seed, results in per_seed.items():
                     if method not in results.methods:
+                        seeds["untrained"].append(seed)
                         continue
                     cell = results.cell(device, budget, method)
                     if cell.episodes is None:
-                        infeasible.append(seed)
+                        seeds["infeasible" if cell.note is None else "no model"].append(seed)
                         continue
                     values["success"].append(cell.episodes.success_rate)
                     values["violation"].append(cell.violation_rate)
                     values["flops"].append(cell.mean_flops)
                     values["latency"].append(cell.mean_latency_ms)
+                    if cell.model is not None:
+                        models[seed] = cell.model
                 cells.append(
                     AggregateCell(
                         device,
@@ -163,16 +222,19 @@ def aggregate(experiment: Experiment, per_seed: dict[int, ConstrainedResults]) -
                         values["violation"],
                         values["flops"],
                         values["latency"],
-                        infeasible,
+                        seeds["infeasible"],
+                        seeds["no model"],
+                        seeds["untrained"],
+                        models,
                     )
                 )
     return cells
 
 
 def format_cell_success(cell: AggregateCell) -> str:
-    """``57.5 ± 9.9%`` over seeds; ``-`` when no seed could run the cell."""
-    if cell.infeasible_seeds or not cell.success_rates:
-        return MISSING
+    """``57.5 ± 9.9%`` over seeds; why not when some seed could not run the cell (:attr:`AggregateCell.missing`)."""
+    if cell.missing is not None:
+        return cell.missing
     ci = "n/a" if math.isnan(cell.success_ci95) else f"{100 * cell.success_ci95:.1f}"
     return f"{100 * cell.success_mean:.1f} ± {ci}%"
 
@@ -194,8 +256,8 @@ def aggregate_table(experiment: Experiment, cells: list[AggregateCell]) -> str:
         previous = device
         for method in methods:
             cell = by_key[(device, budget, method)]
-            if format_cell_success(cell) == MISSING:
-                texts += [MISSING] * len(columns)
+            if cell.missing is not None:
+                texts += [cell.missing] * len(columns)
                 continue
             texts += [
                 format_cell_success(cell),
@@ -213,9 +275,12 @@ def _order(cells: list[AggregateCell], device: str) -> int:
     return [cell.device for cell in cells].index(device)
 
 
-def reference_wins(experiment: Experiment, cells: list[AggregateCell]) -> tuple[int, int, list[tuple[str, float]]]:
+def reference_wins(
+    experiment: Experiment, cells: list[AggregateCell], strict: bool = False
+) -> tuple[int, int, list[tuple[str, float]]]:
     """
-    In how many (device, budget) rows the reference method's mean success is >= every other method's.
+    In how many (device, budget) rows the reference method's mean success is >= (``strict``: >) every other
+    method's.
 
     Rows where the reference cannot run are not counted; a method that cannot run a row does not beat it.
 
@@ -227,11 +292,11 @@ def reference_wins(experiment: Experiment, cells: list[AggregateCell]) -> tuple[
     won, counted, lost = 0, 0, []
     for row, row_cells in by_row.items():
         reference = row_cells[experiment.reference]
-        if format_cell_success(reference) == MISSING:
+        if reference.missing is not None:
             continue
         counted += 1
-        others = [cell.success_mean for name, cell in row_cells.items() if name != experiment.reference and cell.success_rates]
-        if all(reference.success_mean >= other for other in others if not math.isnan(other)):
+        others = [cell.success_mean for name, cell in row_cells.items() if name != experiment.reference and not cell.missing]
+        if all(reference.success_mean > other if strict else reference.success_mean >= other for other in others):
             won += 1
         else:
             lost.append(row)
@@ -249,7 +314,7 @@ def plot_success(experiment: Experiment, cells: list[AggregateCell], folder: Pat
     for device in dict.fromkeys(cell.device for cell in cells):
         figure, axis = plt.subplots(figsize=(5, 3.5))
         for method in (spec.name for spec in experiment.methods):
-            points = [c for c in cells if c.device == device and c.method == method and format_cell_success(c) != MISSING]
+            points = [c for c in cells if c.device == device and c.method == method and c.missing is None]
             if points:
                 axis.errorbar(
                     [c.budget_ms for c in points],

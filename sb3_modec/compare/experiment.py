@@ -4,8 +4,8 @@ An experiment is one YAML mapping (see ``experiments/`` at the top of the reposi
 
     env: sb3_modec/ToyReach-v0        # gymnasium id, trained and evaluated on
     n_timesteps: 8000                 # env steps of every training run
-    seeds: [0, 1, 2]                  # one training run per (training, seed)
-    devices: [orin, xavier_nx, nano, host:onnx]
+    seeds: [0, 1, 2]                  # one training run per (training, seed), and per target of a per-condition method
+    devices: [orin, xavier_nx, nano]  # host:onnx only without baselines (the runtime has no baseline graphs): host
     budgets: derived                  # or a list of ms for every device, or {device name: [ms, ...]}
     num_budgets: 5                    # budgets per device when derived
     episodes: 30                      # evaluation episodes per cell
@@ -15,11 +15,20 @@ An experiment is one YAML mapping (see ``experiments/`` at the top of the reposi
       MoDeC:       {algo: modec, config: ../zoo_configs/modec.yml, selector: ms}
       MoDeC-I:     {algo: modec, config: ../zoo_configs/modec.yml, selector: ims}
       MoDeC-O:     {algo: modec, config: ../zoo_configs/modec.yml, hyperparams: {kd_weight: 0.0, ms_rl_weight: 1.0}}
+      DS-Net:      {algo: dsnet, config: ../zoo_configs/dsnet.yml}
+      RL-AA:       {algo: rlaa, config: ../zoo_configs/rlaa.yml}
+      D2NN:        {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}
+      DRNet:       {algo: drnet, config: ../zoo_configs/drnet.yml, targets: [4, 16]}
 
-Each method names the rl-zoo algorithm, its zoo config (a path relative to the experiment file), hyperparameter
-overrides (rl-zoo's ``-params``) and the selector it is evaluated with. Methods with the same training (algorithm,
-config, overrides) share their training runs: MoDeC and MoDeC-I above are one model per seed, evaluated with two
-selectors. Every problem in the file is reported before any training starts.
+Each method names the rl-zoo algorithm (any of :data:`EVALUATED_ALGORITHMS`), its zoo config (a path relative to
+the experiment file), hyperparameter overrides (rl-zoo's ``-params``) and, for MoDeC only, the selector it is
+evaluated with. A per-condition method (D2NN, DRNet: one model per condition) names its condition grid,
+``targets``: the values of its ``target_budget`` hyperparameter, module budgets in 1..N (N: ``num_modules`` of
+the BudgetWrapper in the zoo config's entry); it is trained once per (target, seed) and evaluated as one method
+whose cells each run the model of the largest target that fits (see
+:mod:`sb3_modec.evaluation.baseline_methods`). Methods with the same training (algorithm, config, overrides) share
+their training runs: MoDeC and MoDeC-I above are one model per seed, evaluated with two selectors. Every problem
+in the file is reported before any training starts.
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, NoReturn, Optional, Union
 
 import yaml
 
@@ -37,7 +46,11 @@ from sb3_modec.common.wrappers import MAX_TIME_BUDGET_MS
 from sb3_modec.evaluation.methods import METHOD_SUFFIXES
 
 #: Algorithms whose trained models the constrained evaluation can run
-EVALUATED_ALGORITHMS = ("modec",)
+EVALUATED_ALGORITHMS = ("modec", "dsnet", "rlaa", "d2nn", "drnet")
+#: The algorithms trained for one condition: a method of one of them names its grid of ``targets``
+PER_CONDITION_ALGORITHMS = ("d2nn", "drnet")
+#: The hyperparameter of a per-condition algorithm that sets its condition (see ``zoo_configs/d2nn.yml``)
+TARGET_HYPERPARAMETER = "target_budget"
 EXPERIMENT_KEYS = {
     "env",
     "n_timesteps",
@@ -52,7 +65,7 @@ EXPERIMENT_KEYS = {
     "env_kwargs",
     "report_latency",
 }
-METHOD_KEYS = {"algo", "config", "hyperparams", "selector"}
+METHOD_KEYS = {"algo", "config", "hyperparams", "selector", "targets"}
 
 
 @dataclass(frozen=True)
@@ -70,25 +83,48 @@ class Training:
     hyperparams: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def target(self) -> Optional[int]:
+        """The condition (``target_budget``) of a per-condition recipe, ``None`` for a one-model one."""
+        target = self.hyperparams.get(TARGET_HYPERPARAMETER)
+        return None if target is None or self.algo not in PER_CONDITION_ALGORITHMS else int(target)
+
+    @property
     def key(self) -> str:
-        """Short stable identifier of the recipe (a hash of its fields)."""
-        text = json.dumps([self.algo, str(self.config), self.hyperparams], sort_keys=True, default=str)
+        """
+        Short stable identifier of the recipe: a hash of the algorithm, the zoo config's *content* (not its path, so
+        that checkouts in other folders share the trials) and the overrides.
+        """
+        config = hashlib.sha1(self.config.read_bytes()).hexdigest()
+        text = json.dumps([self.algo, config, self.hyperparams], sort_keys=True, default=str)
         return hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
 @dataclass(frozen=True)
 class MethodSpec:
     """
-    A column group of the tables: a training recipe and the selector its models are evaluated with.
+    A column group of the tables: its training recipes and the selector its models are evaluated with.
+
+    A one-model method (MoDeC, DS-Net, RL-AA) has one recipe; a per-condition method (D2NN, DRNet) one per target
+    of its grid, the recipe with ``target_budget`` set to that target.
 
     :param name: Name shown in the tables
-    :param training: The training recipe
-    :param selector: Selector of the evaluation (see :data:`sb3_modec.evaluation.methods.METHOD_SUFFIXES`)
+    :param trainings: The training recipes (one, or one per target)
+    :param selector: Selector of the evaluation of a MoDeC model (see
+        :data:`sb3_modec.evaluation.methods.METHOD_SUFFIXES`)
     """
 
     name: str
-    training: Training
+    trainings: tuple[Training, ...]
     selector: str = "ms"
+
+    @property
+    def algo(self) -> str:
+        return self.trainings[0].algo
+
+    @property
+    def per_condition(self) -> bool:
+        """Whether the method is a set of per-condition models (D2NN, DRNet)."""
+        return self.algo in PER_CONDITION_ALGORITHMS
 
 
 @dataclass(frozen=True)
@@ -116,16 +152,24 @@ class Experiment:
     @property
     def trainings(self) -> dict[str, Training]:
         """The distinct training recipes, by key, in method order."""
-        return {method.training.key: method.training for method in self.methods}
+        return {training.key: training for method in self.methods for training in method.trainings}
 
     def trial_name(self, training: Training, seed: int) -> str:
-        """Folder name of one training run: the first method using the recipe, the recipe's key, the seed."""
-        method = next(method for method in self.methods if method.training == training)
-        slug = re.sub(r"[^A-Za-z0-9]+", "_", method.name).strip("_").lower() or "method"
-        return f"{slug}-{training.key}-seed{seed}"
+        """
+        Folder name of one training run: the first method using the recipe, its target (per-condition methods), the
+        recipe's key, the seed.
+        """
+        method = next(method for method in self.methods if training in method.trainings)
+        target = "" if training.target is None else f"-target{training.target}"
+        return f"{slug(method.name)}{target}-{training.key}-seed{seed}"
 
 
-def _fail(path: Path, message: str) -> None:
+def slug(name: str) -> str:
+    """A method's name as a folder name: lower case, runs of other characters than letters and digits as ``_``."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower() or "method"
+
+
+def _fail(path: Path, message: str) -> NoReturn:
     raise ValueError(f"experiment {path}: {message}")
 
 
@@ -176,7 +220,7 @@ def _budget_list(path: Path, value: Any, what: str) -> list[float]:
     return budgets
 
 
-def _method(path: Path, name: str, value: Any, known_algorithms: list[str]) -> MethodSpec:
+def _method(path: Path, name: str, value: Any, known_algorithms: list[str], env: str) -> MethodSpec:
     if not isinstance(value, dict):
         _fail(path, f"method {name!r} must be a mapping with keys {sorted(METHOD_KEYS)}, got {value!r}")
     unknown = sorted(set(value) - METHOD_KEYS)
@@ -186,7 +230,7 @@ def _method(path: Path, name: str, value: Any, known_algorithms: list[str]) -> M
     if algo not in known_algorithms:
         _fail(path, f"method {name!r}: unknown algorithm {algo!r} (known: {known_algorithms})")
     if algo not in EVALUATED_ALGORITHMS:
-        _fail(path, f"method {name!r}: the constrained evaluation cannot run {algo!r} models yet ({EVALUATED_ALGORITHMS})")
+        _fail(path, f"method {name!r}: the constrained evaluation cannot run {algo!r} models ({EVALUATED_ALGORITHMS})")
     if "config" not in value:
         _fail(path, f"method {name!r} needs a zoo config file (config: path relative to the experiment file)")
     config = (path.parent / str(value["config"])).resolve()
@@ -195,10 +239,64 @@ def _method(path: Path, name: str, value: Any, known_algorithms: list[str]) -> M
     hyperparams = value.get("hyperparams") or {}
     if not isinstance(hyperparams, dict):
         _fail(path, f"method {name!r}: hyperparams must be a mapping, got {hyperparams!r}")
+    if "selector" in value and algo != "modec":
+        _fail(path, f"method {name!r}: selector applies to modec methods only, not to {algo!r}")
     selector = value.get("selector", "ms")
     if selector not in METHOD_SUFFIXES:
         _fail(path, f"method {name!r}: unknown selector {selector!r} (choose from {list(METHOD_SUFFIXES)})")
-    return MethodSpec(str(name), Training(str(algo), config, dict(hyperparams)), selector)
+    training = Training(str(algo), config, dict(hyperparams))
+    if algo not in PER_CONDITION_ALGORITHMS:
+        if "targets" in value:
+            _fail(path, f"method {name!r}: targets apply to the per-condition algorithms {PER_CONDITION_ALGORITHMS} only")
+        return MethodSpec(str(name), (training,), selector)
+    if TARGET_HYPERPARAMETER in hyperparams:
+        _fail(path, f"method {name!r}: give its conditions as targets: [...], not {TARGET_HYPERPARAMETER} in hyperparams")
+    targets = _targets(path, name, value.get("targets"), _num_modules(path, name, config, env, hyperparams))
+    trainings = tuple(Training(str(algo), config, {**hyperparams, TARGET_HYPERPARAMETER: target}) for target in targets)
+    return MethodSpec(str(name), trainings, selector)
+
+
+def _targets(path: Path, name: str, value: Any, num_modules: int) -> list[int]:
+    """Check a per-condition method's ``targets``: distinct integer module budgets in 1..N."""
+    if value is None:
+        _fail(path, f"method {name!r} is per-condition: give its condition grid as targets: [K, ...] (K in 1..{num_modules})")
+    if not isinstance(value, list) or not value:
+        _fail(path, f"method {name!r}: targets must be a non-empty list of module budgets, got {value!r}")
+    for target in value:
+        if isinstance(target, bool) or not isinstance(target, int) or not 1 <= target <= num_modules:
+            _fail(path, f"method {name!r}: target {target!r} must be an integer module budget in 1..{num_modules}")
+    if len(set(value)) != len(value):
+        _fail(path, f"method {name!r}: targets repeat: {value}")
+    return sorted(int(target) for target in value)
+
+
+def _num_modules(path: Path, name: str, config: Path, env: str, hyperparams: dict[str, Any]) -> int:
+    """N, the largest module budget: ``num_modules`` of the BudgetWrapper in the zoo config's entry for ``env``."""
+    with open(config) as file:
+        entries = yaml.safe_load(file) or {}
+    if env not in entries:
+        _fail(path, f"method {name!r}: zoo config {config} has no entry for {env}")
+    wrappers = hyperparams.get("env_wrapper", entries[env].get("env_wrapper")) or []
+    for wrapper in wrappers if isinstance(wrappers, list) else [wrappers]:
+        if isinstance(wrapper, dict):
+            for class_path, kwargs in wrapper.items():
+                if class_path.endswith("BudgetWrapper") and "num_modules" in (kwargs or {}):
+                    return int(kwargs["num_modules"])
+    _fail(path, f"method {name!r}: the {env} entry of {config} has no BudgetWrapper with num_modules (needed for N)")
+
+
+def _check_runtime_devices(path: Path, devices: list[str], methods: list[MethodSpec]) -> None:
+    """The baselines have no deployment-runtime graphs: refuse a device that times the runtime (``host:onnx``)."""
+    from sb3_modec.devices import load_device
+
+    runtime = [spec for spec in devices if getattr(load_device(spec), "runs_runtime", False)]
+    baselines = [method.name for method in methods if method.algo != "modec"]
+    if runtime and baselines:
+        _fail(
+            path,
+            f"devices {runtime} time the deployment runtime, which has no graphs for the baselines {baselines}; "
+            "time every method with the eager pass on device 'host' instead",
+        )
 
 
 def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]] = None) -> Experiment:
@@ -240,7 +338,8 @@ def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]
     if not isinstance(methods_data, dict) or not methods_data:
         _fail(path, "methods must be a non-empty mapping of method name -> {algo, config, hyperparams, selector}")
     algorithms = list(ZOO_ALGORITHMS) if known_algorithms is None else known_algorithms
-    methods = [_method(path, name, value, algorithms) for name, value in methods_data.items()]
+    methods = [_method(path, name, value, algorithms, str(data["env"])) for name, value in methods_data.items()]
+    _check_runtime_devices(path, devices, methods)
     reference = str(data.get("reference", methods[0].name))
     if reference not in {method.name for method in methods}:
         _fail(path, f"reference {reference!r} is not one of the methods {[method.name for method in methods]}")

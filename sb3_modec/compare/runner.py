@@ -40,6 +40,28 @@ class ComparisonRun:
     evaluation_s: float
 
 
+def train_comparison(
+    experiment_path: Union[str, Path],
+    output: Union[str, Path, None] = None,
+    address: Optional[str] = None,
+    num_cpus: Optional[int] = None,
+    max_failures: int = 1,
+    verbose: int = 1,
+) -> tuple[Experiment, Path, TrialOutcome]:
+    """
+    The training stage alone (``compare --train-only``, e.g. on a cluster whose evaluation runs elsewhere): check the
+    experiment file, then train its unfinished trials.
+
+    :return: The experiment, the output folder and the training stage's outcome
+    """
+    experiment = load_experiment(experiment_path)
+    folder = Path(output) if output is not None else Path("comparisons") / experiment.name
+    folder.mkdir(parents=True, exist_ok=True)
+    specs = trial_specs(experiment, folder)
+    outcome = train_trials(specs, folder, address=address, num_cpus=num_cpus, max_failures=max_failures, verbose=verbose)
+    return experiment, folder, outcome
+
+
 def run_comparison(
     experiment_path: Union[str, Path],
     output: Union[str, Path, None] = None,
@@ -61,13 +83,9 @@ def run_comparison(
     :param command: The command line recorded in the report and the JSON (default: this process's ``sys.argv``)
     """
     command = shlex.join(sys.argv) if command is None else command
-    experiment = load_experiment(experiment_path)
-    folder = Path(output) if output is not None else Path("comparisons") / experiment.name
-    folder.mkdir(parents=True, exist_ok=True)
-    specs = trial_specs(experiment, folder)
-    outcome = train_trials(specs, folder, address=address, num_cpus=num_cpus, max_failures=max_failures, verbose=verbose)
+    experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose)
     start = time.perf_counter()
-    per_seed = evaluate_seeds(experiment, outcome.finished, progress_bar=verbose > 0)
+    per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar=verbose > 0)
     evaluation_s = time.perf_counter() - start
     cells = aggregate(experiment, per_seed)
     plots = plot_success(experiment, cells, folder) if cells else []
@@ -116,15 +134,18 @@ def _report(
         f"seeds evaluated {sorted(per_seed)}, {evaluation_s:.0f} s wall clock.",
         "- Success: mean over seeds ± 95% CI of that mean (Student t over the seeds); FLOPs: multiply-adds of the "
         "pass; violation: steps over the budget (the previous action is applied). `-`: budget below what K = 1 "
-        "needs on the method's calibration.",
+        "needs on the method's calibration; `no model`: no per-condition model fits the budget; `not trained`: "
+        "the seed's trials of the method failed (with the seeds concerned when not all are).",
     ]
     if outcome.failed:
         lines += ["", "## Failed trials", ""] + [f"- `{name}`: {error}" for name, error in outcome.failed.items()]
     if cells:
         won, counted, lost = reference_wins(experiment, cells)
+        strictly, _, _ = reference_wins(experiment, cells, strict=True)
         lines += ["", "## Table", "", aggregate_table(experiment, cells), ""]
         lines.append(
-            f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows."
+            f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
+            f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it."
             + ("" if not lost else " Rows where it does not: " + ", ".join(f"{d} at {b:.4g} ms" for d, b in lost) + ".")
         )
         lines += [""] + [f"![{path.stem}]({path.name})" for path in plots]

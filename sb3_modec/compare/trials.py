@@ -1,4 +1,5 @@
-"""Training runs of a comparison as Ray Tune trials: one per (training recipe, seed).
+"""Training runs of a comparison as Ray Tune trials: one per (training recipe, seed), a recipe per target of a
+per-condition method.
 
 Each trial trains through :func:`sb3_modec.zoo.zoo_train`, the code path of ``train.py``, with the recipe's zoo
 config and overrides, one torch thread and one Ray CPU. Its folder ``<output>/trials/<trial name>/`` ends with
@@ -94,7 +95,11 @@ class TrialOutcome:
 
 
 def trial_specs(experiment: Experiment, output: Path) -> list[TrialSpec]:
-    """Every (training recipe, seed) trial of an experiment, with its folder under ``output/trials``."""
+    """
+    Every (training recipe, seed) trial of an experiment, with its folder under ``output/trials``, seed by seed (Tune
+    starts them in this order, so a run stopped early has whole seeds of every method rather than every seed of
+    the first methods).
+    """
     return [
         TrialSpec(
             name=experiment.trial_name(training, seed),
@@ -104,8 +109,8 @@ def trial_specs(experiment: Experiment, output: Path) -> list[TrialSpec]:
             seed=seed,
             training=training,
         )
-        for training in experiment.trainings.values()
         for seed in experiment.seeds
+        for training in experiment.trainings.values()
     ]
 
 

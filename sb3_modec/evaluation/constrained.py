@@ -50,7 +50,7 @@ from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
 from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
 from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, EvaluationMethod, calibrate_method
-from sb3_modec.evaluation.results import Budget, Calibration, CellResult, ConstrainedResults
+from sb3_modec.evaluation.results import NO_MODEL, Budget, Calibration, CellResult, ConstrainedResults
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
 ON_INFEASIBLE_CELLS = ("skip", "min_k")
@@ -441,7 +441,7 @@ def evaluate_cell(
         target = choose_model(plan.conditions[method.name], budget_ms)
         if target is None:
             progress.update(n_episodes)
-            return CellResult(plan.device.label, budget_ms, method.name, None, feasible=False, note="no model")
+            return CellResult(plan.device.label, budget_ms, method.name, None, feasible=False, note=NO_MODEL)
         with method.condition(target):
             cell = run_cell(method, plan.device, env, budget_ms, n_episodes, seed, None, progress)
         return dataclasses.replace(cell, model=f"target_budget={target}")

@@ -80,6 +80,10 @@ class Calibration:
         }
 
 
+#: The note of a cell no model of a per-condition method fits (shown in the tables)
+NO_MODEL = "no model"
+
+
 @dataclass(frozen=True)
 class CellResult:
     """

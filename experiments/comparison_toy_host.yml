@@ -1,0 +1,21 @@
+# The host rows of experiments/comparison_toy.yml: the same methods and seeds, hence the same trials when run with the
+# same --output (after comparison_toy.yml it trains nothing), evaluated on the host. Run it on a quiet machine: host
+# timings are measured. Every method runs its eager torch pass (device host, not host:onnx): the deployment runtime
+# has no graphs for the baselines, and the runner refuses host:onnx with them (MoDeC's deployed pass on the host:
+# docs/results/host_constrained.md).
+# python -m sb3_modec compare experiments/comparison_toy_host.yml --output comparisons/comparison_toy
+# The condition grids are comparison_toy.yml's (see the reasons there).
+env: sb3_modec/ToyReach-v0
+n_timesteps: 8000
+seeds: [0, 1, 2]
+devices: [host]  # measured
+budgets: derived
+num_budgets: 5
+episodes: 30
+reference: MoDeC
+methods:
+  MoDeC: {algo: modec, config: ../zoo_configs/modec.yml}
+  DS-Net: {algo: dsnet, config: ../zoo_configs/dsnet.yml}
+  RL-AA: {algo: rlaa, config: ../zoo_configs/rlaa.yml}
+  D2NN: {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}
+  DRNet: {algo: drnet, config: ../zoo_configs/drnet.yml, targets: [4, 16]}
