@@ -238,7 +238,12 @@ def compare(args: argparse.Namespace) -> None:
             raise ValueError(f"{len(outcome.failed)} trials failed for good: {', '.join(outcome.failed)}")
         return
     run = run_comparison(
-        args.experiment, args.output, address=args.address, max_failures=args.max_failures, command=args.command_line
+        args.experiment,
+        args.output,
+        address=args.address,
+        max_failures=args.max_failures,
+        command=args.command_line,
+        train=not args.evaluate_only,
     )
     print(run.report.read_text())
     print(f"Report and JSON written to {run.report.parent}")
@@ -349,8 +354,14 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     compare_parser.add_argument("--output", help="output folder (default: comparisons/<experiment name>)")
     compare_parser.add_argument("--address", help="address of an existing Ray cluster (default: a local Ray)")
     compare_parser.add_argument("--max-failures", type=int, default=1, help="retries of a failed trial")
-    compare_parser.add_argument(
+    stages = compare_parser.add_mutually_exclusive_group()
+    stages.add_argument(
         "--train-only", action="store_true", help="train the unfinished trials, do not evaluate (a rerun evaluates)"
+    )
+    stages.add_argument(
+        "--evaluate-only",
+        action="store_true",
+        help="train nothing: evaluate the finished trials, report the others as not trained",
     )
     compare_parser.set_defaults(func=compare)
 

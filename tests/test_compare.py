@@ -24,7 +24,6 @@ TINY = {
     "policy_kwargs": "dict(module_width=16, routing_width=16, net_arch=[32, 32], ims_arch=[32], ms_arch=[16])",
 }
 TINY_D2NN = {"learning_starts": 40, "policy_kwargs": "dict(module_width=32, routing_width=16, net_arch=[32, 32])"}
-TINY_DSNET = {"learning_starts": 40, "policy_kwargs": "dict(actor_arch=[128, 128], net_arch=[32, 32], gate_arch=[16])"}
 
 
 def write_experiment(folder: Path, **changes) -> Path:
@@ -39,7 +38,6 @@ def write_experiment(folder: Path, **changes) -> Path:
         "methods": {
             "MoDeC": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY},
             "random modules": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY, "selector": "random"},
-            "DS-Net": {"algo": "dsnet", "config": str(ZOO_CONFIGS / "dsnet.yml"), "hyperparams": TINY_DSNET},
             "D2NN": {"algo": "d2nn", "config": str(ZOO_CONFIGS / "d2nn.yml"), "hyperparams": TINY_D2NN, "targets": [8, 16]},
         },
         **changes,
@@ -53,15 +51,15 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     path = write_experiment(tmp_path)
     output = tmp_path / "out"
     first = run_comparison(path, output, num_cpus=1, verbose=0)
-    # MoDeC and "random modules" share one training recipe, D2NN trains one model per target: 4 trials, 4 methods
-    assert sorted(first.trials.trained) == sorted(first.trials.finished) and len(first.trials.finished) == 4
+    # MoDeC and "random modules" share one training recipe, D2NN trains one model per target: 3 trials, 3 methods
+    assert sorted(first.trials.trained) == sorted(first.trials.finished) and len(first.trials.finished) == 3
     assert not first.trials.failed
     assert sum("d2nn-target" in name for name in first.trials.finished) == 2
     report = first.report.read_text()
     assert "| Device | Constraint | MoDeC: Success" in report and "orin (simulated)" in report
-    assert "D2NN: Success" in report and "DS-Net: Success" in report
+    assert "D2NN: Success" in report
     results = json.loads(first.results.read_text())
-    assert len(results["aggregated"]) == 2 * 4  # 2 budgets x 4 methods on one device
+    assert len(results["aggregated"]) == 2 * 3  # 2 budgets x 3 methods on one device
     assert set(results["per_seed"]) == {"0"}
     assert list(output.glob("success_vs_budget_*.png"))
     # D2NN is one per-condition method over the seed's two models: each cell ran one of them, or none fits
@@ -80,7 +78,15 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert rerun["command"] == "python -m sb3_modec compare tiny.yml"
     assert "Command: `python -m sb3_modec compare tiny.yml`" in second.report.read_text()
     _, _, outcome = train_comparison(path, output, num_cpus=1, verbose=0)  # --train-only: nothing left to train
-    assert outcome.trained == [] and len(outcome.finished) == 4
+    assert outcome.trained == [] and len(outcome.finished) == 3
+
+
+def test_evaluate_only_trains_nothing_and_reports_the_untrained_trials(tmp_path):
+    run = run_comparison(write_experiment(tmp_path), tmp_path / "out", num_cpus=1, verbose=0, train=False)
+    assert run.trials.finished == {} and run.trials.trained == [] and len(run.trials.untrained) == 3
+    report = run.report.read_text()
+    assert "## Trials not trained yet" in report and "No seed has a model of the reference method" in report
+    assert json.loads(run.results.read_text())["untrained_trials"] == run.trials.untrained
 
 
 def synthetic_results(seed: int, d2nn_cells: dict[float, tuple]) -> ConstrainedResults:

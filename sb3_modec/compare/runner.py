@@ -47,17 +47,23 @@ def train_comparison(
     num_cpus: Optional[int] = None,
     max_failures: int = 1,
     verbose: int = 1,
+    train: bool = True,
 ) -> tuple[Experiment, Path, TrialOutcome]:
     """
     The training stage alone (``compare --train-only``, e.g. on a cluster whose evaluation runs elsewhere): check the
     experiment file, then train its unfinished trials.
 
+    :param train: ``False`` (``compare --evaluate-only``): train nothing, only collect the finished trials (e.g. to
+        evaluate them while another process is still training the others)
     :return: The experiment, the output folder and the training stage's outcome
     """
     experiment = load_experiment(experiment_path)
     folder = Path(output) if output is not None else Path("comparisons") / experiment.name
     folder.mkdir(parents=True, exist_ok=True)
     specs = trial_specs(experiment, folder)
+    if not train:
+        finished = {spec.name: spec for spec in specs if spec.finished}
+        return experiment, folder, TrialOutcome(finished, untrained=[spec.name for spec in specs if not spec.finished])
     outcome = train_trials(specs, folder, address=address, num_cpus=num_cpus, max_failures=max_failures, verbose=verbose)
     return experiment, folder, outcome
 
@@ -70,6 +76,7 @@ def run_comparison(
     max_failures: int = 1,
     verbose: int = 1,
     command: Optional[str] = None,
+    train: bool = True,
 ) -> ComparisonRun:
     """
     Run a comparison (see the module docstring); the experiment file is checked before anything starts.
@@ -81,9 +88,11 @@ def run_comparison(
     :param max_failures: Retries of a failed trial
     :param verbose: 0 silent, 1 progress (Tune's and the evaluation's)
     :param command: The command line recorded in the report and the JSON (default: this process's ``sys.argv``)
+    :param train: ``False``: evaluate the finished trials only, the others are reported as not trained (see
+        :func:`train_comparison`)
     """
     command = shlex.join(sys.argv) if command is None else command
-    experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose)
+    experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose, train)
     start = time.perf_counter()
     per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar=verbose > 0)
     evaluation_s = time.perf_counter() - start
@@ -98,6 +107,7 @@ def run_comparison(
                 "trials": {name: spec.folder for name, spec in outcome.finished.items()},
                 "failed_trials": outcome.failed,
                 "trained_now": outcome.trained,
+                "untrained_trials": outcome.untrained,
                 "training_wall_s": outcome.wall_s,
                 "evaluation_wall_s": evaluation_s,
                 "aggregated": [cell.to_dict() for cell in cells],
@@ -135,10 +145,14 @@ def _report(
         "- Success: mean over seeds ± 95% CI of that mean (Student t over the seeds); FLOPs: multiply-adds of the "
         "pass; violation: steps over the budget (the previous action is applied). `-`: budget below what K = 1 "
         "needs on the method's calibration; `no model`: no per-condition model fits the budget; `not trained`: "
-        "the seed's trials of the method failed (with the seeds concerned when not all are).",
+        "the seed has no model of the method (its trials failed or were not trained); with the seeds concerned when "
+        "not all are. A per-condition method whose seed lacks some targets' models runs the targets it has.",
     ]
     if outcome.failed:
         lines += ["", "## Failed trials", ""] + [f"- `{name}`: {error}" for name, error in outcome.failed.items()]
+    if outcome.untrained:
+        lines += ["", "## Trials not trained yet (evaluated without them: `--evaluate-only`)", ""]
+        lines += [f"- `{name}`" for name in outcome.untrained]
     if cells:
         won, counted, lost = reference_wins(experiment, cells)
         strictly, _, _ = reference_wins(experiment, cells, strict=True)

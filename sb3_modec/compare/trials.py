@@ -86,12 +86,14 @@ class TrialOutcome:
     :param failed: Trial name -> error text
     :param trained: Names of the trials this invocation trained (the others were already finished)
     :param wall_s: Wall-clock seconds of the training stage
+    :param untrained: Names of the unfinished trials this invocation did not train (``compare --evaluate-only``)
     """
 
     finished: dict[str, TrialSpec] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
     trained: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    untrained: list[str] = field(default_factory=list)
 
 
 def trial_specs(experiment: Experiment, output: Path) -> list[TrialSpec]:
