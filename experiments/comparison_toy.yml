@@ -10,7 +10,10 @@
 # Intermediate targets would add a training per seed each and little information on this env, which does not need
 # capacity (every baseline configuration reached 100% success in baselines_toy.md).
 env: sb3_modec/ToyReach-v0
-n_timesteps: 8000  # the toy entry's n_timesteps in every zoo config
+# 4000 env steps (half the toy entry's 8000), MoDeC's phases scaled alike (5/8 pre-training, 2/8 joint, 1/8
+# distillation): 21 trainings at 8000 steps did not fit one 3-hour session on the 2-core machine (about 30 min each
+# with the rest of the session beside them); at 4000 steps the toy policies reach about 95% rollout success.
+n_timesteps: 4000
 seeds: [0, 1, 2]
 devices: [orin, xavier_nx, nano, nano_cpu]  # simulated
 budgets: derived
@@ -18,7 +21,10 @@ num_budgets: 5
 episodes: 30
 reference: MoDeC
 methods:
-  MoDeC: {algo: modec, config: ../zoo_configs/modec.yml}
+  MoDeC:
+    algo: modec
+    config: ../zoo_configs/modec.yml
+    hyperparams: {pretrain_steps: 2500, joint_steps: 1000, distill_steps: 500}
   DS-Net: {algo: dsnet, config: ../zoo_configs/dsnet.yml}
   RL-AA: {algo: rlaa, config: ../zoo_configs/rlaa.yml}
   D2NN: {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}
