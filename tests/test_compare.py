@@ -11,6 +11,7 @@ pytest.importorskip("ray")
 
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins
+from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, run_fields, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
 
@@ -87,6 +88,21 @@ def test_evaluate_only_trains_nothing_and_reports_the_untrained_trials(tmp_path)
     report = run.report.read_text()
     assert "## Trials not trained yet" in report and "No seed has a model of the reference method" in report
     assert json.loads(run.results.read_text())["untrained_trials"] == run.trials.untrained
+
+
+def test_a_finished_trial_of_another_run_is_not_skipped_but_refused(tmp_path):
+    """The folder name holds neither the env steps nor the env: a finished trial of other steps must not count."""
+    path = write_experiment(tmp_path)
+    output = tmp_path / "out"
+    (spec, *_) = trial_specs(load_experiment(path), output)
+    folder = Path(spec.folder)
+    folder.mkdir(parents=True)
+    (folder / MODEL_FILE).write_bytes(b"")
+    (folder / METRICS_FILE).write_text(json.dumps({**run_fields(spec), "n_timesteps": 8000}))
+    with pytest.raises(ValueError, match=r"holds a finished run with n_timesteps 8000 \(the experiment: 120\)"):
+        run_comparison(path, output, num_cpus=1, verbose=0)
+    (folder / METRICS_FILE).write_text(json.dumps(run_fields(spec)))  # the same run: skipped as finished
+    assert spec.name in train_comparison(path, output, verbose=0, train=False)[2].finished
 
 
 def synthetic_results(seed: int, d2nn_cells: dict[float, tuple]) -> ConstrainedResults:

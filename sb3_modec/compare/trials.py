@@ -102,7 +102,7 @@ def trial_specs(experiment: Experiment, output: Path) -> list[TrialSpec]:
     starts them in this order, so a run stopped early has whole seeds of every method rather than every seed of
     the first methods).
     """
-    return [
+    specs = [
         TrialSpec(
             name=experiment.trial_name(training, seed),
             folder=str((output / "trials" / experiment.trial_name(training, seed)).resolve()),
@@ -114,6 +114,38 @@ def trial_specs(experiment: Experiment, output: Path) -> list[TrialSpec]:
         for seed in experiment.seeds
         for training in experiment.trainings.values()
     ]
+    for spec in specs:
+        check_finished(spec)
+    return specs
+
+
+def run_fields(spec: TrialSpec) -> dict[str, Any]:
+    """What defines a trial's run, as its ``metrics.json`` records it (JSON values)."""
+    fields = {
+        "algo": spec.training.algo,
+        "env": spec.env,
+        "seed": spec.seed,
+        "n_timesteps": spec.n_timesteps,
+        "hyperparams": spec.training.hyperparams,
+    }
+    return json.loads(json.dumps(fields, default=str))
+
+
+def check_finished(spec: TrialSpec) -> None:
+    """
+    A finished trial is skipped only if its recorded run is the one the experiment asks for: the folder name does
+    not hold the env nor the env steps, so another experiment's run in the same ``--output`` raises a ``ValueError``.
+    (Entries an older ``metrics.json`` lacks are not compared.)
+    """
+    if not spec.finished:
+        return
+    with open(Path(spec.folder) / METRICS_FILE) as file:
+        recorded = json.load(file)
+    expected = run_fields(spec)
+    differ = {key: (recorded[key], value) for key, value in expected.items() if key in recorded and recorded[key] != value}
+    if differ:
+        text = ", ".join(f"{key} {was!r} (the experiment: {now!r})" for key, (was, now) in differ.items())
+        raise ValueError(f"trial folder {spec.folder} holds a finished run with {text}; give another --output")
 
 
 def run_trial(spec: TrialSpec) -> dict[str, Any]:
@@ -142,15 +174,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
     if len(models) != 1:
         raise RuntimeError(f"trial {spec.name}: expected one trained model under {zoo_folder}, found {models}")
     shutil.copyfile(models[0], folder / MODEL_FILE)
-    metrics = {
-        "trial": spec.name,
-        "algo": spec.training.algo,
-        "seed": spec.seed,
-        "n_timesteps": spec.n_timesteps,
-        "hyperparams": spec.training.hyperparams,
-        "config": str(spec.training.config),
-        "wall_s": wall_s,
-    }
+    metrics = {"trial": spec.name, **run_fields(spec), "config": str(spec.training.config), "wall_s": wall_s}
     with open(folder / METRICS_FILE, "w") as file:
         json.dump(metrics, file, indent=2, default=str)
     return metrics
