@@ -10,7 +10,7 @@ import yaml
 pytest.importorskip("ray")
 
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
-from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins
+from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins, uncontested_rows
 from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, run_fields, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
@@ -137,6 +137,7 @@ def test_cells_a_seed_could_not_run_are_reported_not_filled_in(tmp_path):
     assert "| no model | no model | no model |" in table and "no model (seeds [1])" in table
     # MoDeC's rows: D2NN cannot run 1 (no seed) nor 2 (not every seed), so MoDeC wins them; it loses 3 (50% < 100%)
     assert reference_wins(experiment, aggregate(experiment, per_seed)) == (2, 3, [("orin", 3.0)])
+    assert uncontested_rows(experiment, aggregate(experiment, per_seed)) == 2
     # a seed with no D2NN model at all (its trials failed) is "not trained", not left out of the mean
     del per_seed[1].methods[1]
     assert next(c for c in aggregate(experiment, per_seed) if c.method == "D2NN" and c.budget_ms == 3.0).missing == (

@@ -303,6 +303,17 @@ def reference_wins(
     return won, counted, lost
 
 
+def uncontested_rows(experiment: Experiment, cells: list[AggregateCell]) -> int:
+    """Rows the reference method runs and no other method does (it wins them by default)."""
+    rows = {(cell.device, cell.budget_ms) for cell in cells}
+    by_key = {(cell.device, cell.budget_ms, cell.method): cell for cell in cells}
+    return sum(
+        by_key[(*row, experiment.reference)].missing is None
+        and all(by_key[(*row, spec.name)].missing for spec in experiment.methods if spec.name != experiment.reference)
+        for row in rows
+    )
+
+
 def plot_success(experiment: Experiment, cells: list[AggregateCell], folder: Path) -> list[Path]:
     """One success-vs-budget PNG per device, a line per method with its 95% CI over seeds."""
     import matplotlib

@@ -16,7 +16,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
 
-from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, plot_success, reference_wins
+from sb3_modec.compare.aggregate import (
+    aggregate,
+    aggregate_table,
+    evaluate_seeds,
+    plot_success,
+    reference_wins,
+    uncontested_rows,
+)
 from sb3_modec.compare.experiment import Experiment, load_experiment
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 
@@ -159,7 +166,8 @@ def _report(
         lines += ["", "## Table", "", aggregate_table(experiment, cells), ""]
         lines.append(
             f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
-            f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it."
+            f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it "
+            f"({uncontested_rows(experiment, cells)} rows no other method runs)."
             + ("" if not lost else " Rows where it does not: " + ", ".join(f"{d} at {b:.4g} ms" for d, b in lost) + ".")
         )
         lines += [""] + [f"![{path.stem}]({path.name})" for path in plots]
