@@ -2,8 +2,9 @@
 
 Writes to the output folder: ``report.md`` (the command, the trials, the wall-clock times, the table over seeds,
 in which rows the reference method beats every other method), ``results.json`` (every per-seed number, the
-aggregated cells and the trials), one ``success_vs_budget_<device>.png`` per device, and ``trials/`` and
-``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads).
+aggregated cells and the trials), one ``success_vs_budget_<device>.png`` per device, ``trials/`` and
+``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads), and ``models/`` (per seed,
+a directory of links to a per-condition method's per-target models, as ``evaluate --model NAME=DIR`` takes them).
 """
 
 from __future__ import annotations
