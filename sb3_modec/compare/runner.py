@@ -2,8 +2,9 @@
 
 Writes to the output folder: ``report.md`` (the command, the trials, the wall-clock times, the table over seeds,
 in which rows the reference method beats every other method), ``results.json`` (every per-seed number, the
-aggregated cells and the trials), one ``success_vs_budget_<device>.png`` per device, and ``trials/`` and
-``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads).
+aggregated cells and the trials), one ``success_vs_budget_<device>.png`` per device, ``trials/`` and
+``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads), and ``models/`` (per seed,
+a directory of links to a per-condition method's per-target models, as ``evaluate --model NAME=DIR`` takes them).
 """
 
 from __future__ import annotations
@@ -16,7 +17,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
 
-from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, plot_success, reference_wins
+from sb3_modec.compare.aggregate import (
+    aggregate,
+    aggregate_table,
+    evaluate_seeds,
+    plot_success,
+    reference_wins,
+    uncontested_rows,
+)
 from sb3_modec.compare.experiment import Experiment, load_experiment
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 
@@ -40,6 +48,34 @@ class ComparisonRun:
     evaluation_s: float
 
 
+def train_comparison(
+    experiment_path: Union[str, Path],
+    output: Union[str, Path, None] = None,
+    address: Optional[str] = None,
+    num_cpus: Optional[int] = None,
+    max_failures: int = 1,
+    verbose: int = 1,
+    train: bool = True,
+) -> tuple[Experiment, Path, TrialOutcome]:
+    """
+    The training stage alone (``compare --train-only``, e.g. on a cluster whose evaluation runs elsewhere): check the
+    experiment file, then train its unfinished trials.
+
+    :param train: ``False`` (``compare --evaluate-only``): train nothing, only collect the finished trials (e.g. to
+        evaluate them while another process is still training the others)
+    :return: The experiment, the output folder and the training stage's outcome
+    """
+    experiment = load_experiment(experiment_path)
+    folder = Path(output) if output is not None else Path("comparisons") / experiment.name
+    folder.mkdir(parents=True, exist_ok=True)
+    specs = trial_specs(experiment, folder)
+    if not train:
+        finished = {spec.name: spec for spec in specs if spec.finished}
+        return experiment, folder, TrialOutcome(finished, untrained=[spec.name for spec in specs if not spec.finished])
+    outcome = train_trials(specs, folder, address=address, num_cpus=num_cpus, max_failures=max_failures, verbose=verbose)
+    return experiment, folder, outcome
+
+
 def run_comparison(
     experiment_path: Union[str, Path],
     output: Union[str, Path, None] = None,
@@ -48,6 +84,7 @@ def run_comparison(
     max_failures: int = 1,
     verbose: int = 1,
     command: Optional[str] = None,
+    train: bool = True,
 ) -> ComparisonRun:
     """
     Run a comparison (see the module docstring); the experiment file is checked before anything starts.
@@ -59,15 +96,13 @@ def run_comparison(
     :param max_failures: Retries of a failed trial
     :param verbose: 0 silent, 1 progress (Tune's and the evaluation's)
     :param command: The command line recorded in the report and the JSON (default: this process's ``sys.argv``)
+    :param train: ``False``: evaluate the finished trials only, the others are reported as not trained (see
+        :func:`train_comparison`)
     """
     command = shlex.join(sys.argv) if command is None else command
-    experiment = load_experiment(experiment_path)
-    folder = Path(output) if output is not None else Path("comparisons") / experiment.name
-    folder.mkdir(parents=True, exist_ok=True)
-    specs = trial_specs(experiment, folder)
-    outcome = train_trials(specs, folder, address=address, num_cpus=num_cpus, max_failures=max_failures, verbose=verbose)
+    experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose, train)
     start = time.perf_counter()
-    per_seed = evaluate_seeds(experiment, outcome.finished, progress_bar=verbose > 0)
+    per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar=verbose > 0)
     evaluation_s = time.perf_counter() - start
     cells = aggregate(experiment, per_seed)
     plots = plot_success(experiment, cells, folder) if cells else []
@@ -80,6 +115,7 @@ def run_comparison(
                 "trials": {name: spec.folder for name, spec in outcome.finished.items()},
                 "failed_trials": outcome.failed,
                 "trained_now": outcome.trained,
+                "untrained_trials": outcome.untrained,
                 "training_wall_s": outcome.wall_s,
                 "evaluation_wall_s": evaluation_s,
                 "aggregated": [cell.to_dict() for cell in cells],
@@ -116,15 +152,23 @@ def _report(
         f"seeds evaluated {sorted(per_seed)}, {evaluation_s:.0f} s wall clock.",
         "- Success: mean over seeds ± 95% CI of that mean (Student t over the seeds); FLOPs: multiply-adds of the "
         "pass; violation: steps over the budget (the previous action is applied). `-`: budget below what K = 1 "
-        "needs on the method's calibration.",
+        "needs on the method's calibration; `no model`: no per-condition model fits the budget; `not trained`: "
+        "the seed has no model of the method (its trials failed or were not trained); with the seeds concerned when "
+        "not all are. A per-condition method whose seed lacks some targets' models runs the targets it has.",
     ]
     if outcome.failed:
         lines += ["", "## Failed trials", ""] + [f"- `{name}`: {error}" for name, error in outcome.failed.items()]
+    if outcome.untrained:
+        lines += ["", "## Trials not trained yet (evaluated without them: `--evaluate-only`)", ""]
+        lines += [f"- `{name}`" for name in outcome.untrained]
     if cells:
         won, counted, lost = reference_wins(experiment, cells)
+        strictly, _, _ = reference_wins(experiment, cells, strict=True)
         lines += ["", "## Table", "", aggregate_table(experiment, cells), ""]
         lines.append(
-            f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows."
+            f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
+            f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it "
+            f"({uncontested_rows(experiment, cells)} rows no other method runs)."
             + ("" if not lost else " Rows where it does not: " + ", ".join(f"{d} at {b:.4g} ms" for d, b in lost) + ".")
         )
         lines += [""] + [f"![{path.stem}]({path.name})" for path in plots]
