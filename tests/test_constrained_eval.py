@@ -192,6 +192,10 @@ def test_budget_below_minimum(model):
     kwargs = dict(env_id=ENV_ID, n_episodes=1, samples_per_k=2, env_kwargs=dict(max_episode_steps=5))
     with pytest.raises(ValueError, match="no K can meet it, K=1 needs at least"):
         evaluate_constrained(methods, ["orin"], budgets=[0.1, 5.0], **kwargs)
+    # budgets fixed from another model's calibration (the comparison's later seeds): reported, not refused
+    unchecked = evaluate_constrained(methods, ["orin"], budgets=[0.1, 5.0], check_feasible=False, **kwargs)
+    assert not unchecked.cell("orin (simulated)", 0.1, "MoDeC").feasible
+    assert unchecked.cell("orin (simulated)", 5.0, "MoDeC").feasible
     for quantile in (0.0, 1.0):
         with pytest.raises(ValueError, match=r"quantile must be in \(0, 1\)"):
             evaluate_constrained(methods, ["orin"], budgets=[5.0], quantile=quantile, **kwargs)

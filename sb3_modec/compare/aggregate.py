@@ -181,6 +181,7 @@ def evaluate_seeds(
             seed=experiment.eval_seed,
             progress_bar=progress_bar,
             env_kwargs=experiment.env_kwargs,
+            check_feasible=experiment.budgets is not None or not results,  # derived: another seed's K = 1 may not fit
         )
         if budgets is None:  # derived from the first seed's reference calibration, then fixed for the others
             budgets = {names[label]: values for label, values in results[seed].budgets.items()}

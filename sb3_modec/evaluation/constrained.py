@@ -230,6 +230,7 @@ def plan_device(
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
     reference: Optional[str] = None,
     num_states: int = DEFAULT_NUM_STATES,
+    check_feasible: bool = True,
 ) -> DevicePlan:
     """
     Calibrate the adaptive methods on a device, then fix and check its budgets (see :func:`evaluate_constrained`).
@@ -248,6 +249,7 @@ def plan_device(
     :param reference: The adaptive method whose calibration derives the budgets (``None``: the first adaptive one;
         :data:`ALL_METHODS`: the range of all of them)
     :param num_states: Distinct env states each per-condition model is timed on (its own rollouts)
+    :param check_feasible: Raise for a budget no method can meet (with ``on_infeasible="skip"``)
     """
     calibrations = {
         method.name: calibrate_method(
@@ -275,7 +277,8 @@ def plan_device(
     checked = check_budgets(budgets, device.label)
     minima = [c.min_budget_ms for c in calibrations.values()] + [c.min_budget_ms for cs in conditions.values() for c in cs]
     for budget in checked:
-        if on_infeasible == "skip" and minima and all(np.float32(budget) < np.float32(minimum) for minimum in minima):
+        unmet = minima and all(np.float32(budget) < np.float32(minimum) for minimum in minima)
+        if check_feasible and on_infeasible == "skip" and unmet:
             minimum = min(minima)
             raise ValueError(
                 f"time budget {budget} ms on {device.label}: no K can meet it, K=1 needs at least {minimum:.4g} ms "
@@ -323,6 +326,7 @@ def evaluate_constrained(
     online_adapter: Union[bool, Mapping[str, Any]] = False,
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
     reference: Optional[str] = None,
+    check_feasible: bool = True,
 ) -> ConstrainedResults:
     """
     Constrained evaluation of several methods on several devices (see the module docstring for the protocol).
@@ -358,6 +362,8 @@ def evaluate_constrained(
     :param reference: Name of the adaptive method whose calibration derives a device's budgets (default: the
         first adaptive method), or :data:`ALL_METHODS`: from the least any adaptive method needs (K = 1) to the
         slowest calibration sample of any
+    :param check_feasible: Raise a ``ValueError`` for a budget no method can meet (with ``on_infeasible="skip"``);
+        ``False``: report its cells as infeasible (budgets fixed from another model's calibration, e.g. another seed)
     """
     names = [method.name for method in methods]
     check_settings(names, len(devices), n_episodes, quantile, on_infeasible)
@@ -395,6 +401,7 @@ def evaluate_constrained(
             moving_budgets,
             reference,
             num_states,
+            check_feasible,
         )
         for device in loaded
     ]
