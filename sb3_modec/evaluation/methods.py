@@ -33,17 +33,17 @@ from sb3_modec.modec.policies import MoDeCPolicy
 LEARNED_SELECTORS = ("ms", "ims")
 #: Method name of each selector, after the model's name
 METHOD_SUFFIXES = {"ms": "", "ims": "-I", "random": " (random modules)", "full": " (full net)"}
-#: The evaluation's calibration (see :func:`calibrate_method`): each K timed twice on each of
-#: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 64 samples per K (1024 for N = 16). The
-#: bound of the pooled spread's 99th percentile is then the 6th largest sample rather than the 3rd of 512 (see
-#: :func:`~sb3_modec.devices.calibration.spread_factor`), so that a few scheduling spikes of a shared host (several ms
-#: against passes of 0.1 ms) do not set every K's target.
+#: The evaluation's calibration (see :func:`calibrate_method`): each K timed once on each of
+#: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 32 samples per K (512 for N = 16, enough
+#: to bound the 99th percentile of the pooled spread, see :func:`~sb3_modec.devices.calibration.spread_factor`).
+#: 64 per K was tried: its bound (the 6th largest of 1024 rather than the 3rd of 512) sits closer to the true 99th
+#: percentile, and the simulated boards' lowest cells of ``make demo`` rose to 1.6-1.7% violations.
 #: p = -3 (eq. 13): the percentile targets already carry the tail, so the penalty only has to keep pi_da below
 #: targets that are not monotone in K.
-EVAL_SAMPLES_PER_K = 64
+EVAL_SAMPLES_PER_K = 32
 #: The latency percentile the evaluation's adapters target: the paper's 1% violation rate. A higher one (0.995) was
-#: tried on the host: its bound is the 2nd largest of 1024 samples, and two spikes of 3 ms set a 5.7x safety margin
-#: (``--quantile`` sets another).
+#: tried on the host: its bound is then the largest of 512 samples (the 2nd of 1024), and two spikes of 3 ms set a
+#: 5.7x safety margin (``--quantile`` sets another).
 EVAL_QUANTILE = 0.99
 EVAL_PENALTY = -3.0
 
