@@ -36,8 +36,8 @@ METHOD_SUFFIXES = {"ms": "", "ims": "-I", "random": " (random modules)", "full":
 #: The evaluation's calibration (see :func:`calibrate_method`): each K timed once on each of
 #: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 32 samples per K (512 for N = 16, enough
 #: to bound the 99th percentile of the pooled spread, see :func:`~sb3_modec.devices.calibration.spread_factor`).
-#: 64 per K was tried: its bound (the 6th largest of 1024 rather than the 3rd of 512) sits closer to the true 99th
-#: percentile, and the simulated boards' lowest cells of ``make demo`` rose to 1.6-1.7% violations.
+#: 64 per K was tried: its bound (the 6th largest of 1024 rather than the 3rd of 512) leaves less headroom over the
+#: true 99th percentile, and in the one ``make demo`` run with it the simulated boards' lowest cells were at 1.6-1.7%.
 #: p = -3 (eq. 13): the percentile targets already carry the tail, so the penalty only has to keep pi_da below
 #: targets that are not monotone in K.
 EVAL_SAMPLES_PER_K = 32
