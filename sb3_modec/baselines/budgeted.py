@@ -37,6 +37,7 @@ from sb3_modec.common.observations import (
     check_observation,
     check_observation_space,
 )
+from sb3_modec.common.optimizers import make_adam
 from sb3_modec.devices.base import PassCost
 from sb3_modec.nets.budget_gate import BudgetGate
 from sb3_modec.nets.masks import module_budget
@@ -327,7 +328,7 @@ class BudgetGatedSAC(MultiTaskSAC):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        self.gate_optimizer = th.optim.Adam(self.policy.gate.parameters(), lr=self.gate_learning_rate)
+        self.gate_optimizer = make_adam(self.policy.gate.parameters(), lr=self.gate_learning_rate)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()

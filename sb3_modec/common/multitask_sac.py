@@ -20,6 +20,7 @@ from stable_baselines3.sac import SAC
 from torch.nn import functional as F
 
 from sb3_modec.common.observations import check_observation_space
+from sb3_modec.common.optimizers import make_adam
 
 
 class MultiTaskSAC(SAC):
@@ -56,7 +57,7 @@ class MultiTaskSAC(SAC):
         if self.log_ent_coef is not None:
             # One temperature per task (eq. 3), all starting from SAC's initial value
             self.log_ent_coef = self.log_ent_coef.detach().repeat(self.num_tasks).requires_grad_(True)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
+            self.ent_coef_optimizer = make_adam([self.log_ent_coef], lr=self.lr_schedule(1))
 
     def task_temperatures(self) -> th.Tensor:
         """The current per-task temperatures alpha_tau, shape (num_tasks,)."""

@@ -13,6 +13,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_modec.common.multitask_sac import MultiTaskSAC
+from sb3_modec.common.optimizers import make_adam
 from sb3_modec.modec.ims_training import SelectionBuffer
 from sb3_modec.modec.policies import MoDeCPolicy
 
@@ -133,8 +134,8 @@ class MoDeC(MultiTaskSAC):
             )
         super()._setup_model()
         policy = self.policy
-        self.ims_optimizer = th.optim.Adam(policy.ims_selector.parameters(), lr=self.ims_learning_rate)
-        self.ms_optimizer = th.optim.Adam(policy.ms_selector.parameters(), lr=self.ms_learning_rate)
+        self.ims_optimizer = make_adam(policy.ims_selector.parameters(), lr=self.ims_learning_rate)
+        self.ms_optimizer = make_adam(policy.ms_selector.parameters(), lr=self.ms_learning_rate)
         ims = policy.ims_selector
         action_dim = int(np.prod(self.action_space.shape))
         self.selection_buffer = SelectionBuffer(

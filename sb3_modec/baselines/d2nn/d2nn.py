@@ -56,6 +56,7 @@ from torch.nn import functional as F
 
 from sb3_modec.baselines.d2nn.policies import D2NNPolicy
 from sb3_modec.baselines.per_condition import PerConditionSAC
+from sb3_modec.common.optimizers import make_adam
 
 
 class D2NN(PerConditionSAC):
@@ -105,7 +106,7 @@ class D2NN(PerConditionSAC):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        self.selector_optimizer = th.optim.Adam(self.policy.control_nodes.parameters(), lr=self.selector_learning_rate)
+        self.selector_optimizer = make_adam(self.policy.control_nodes.parameters(), lr=self.selector_learning_rate)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
