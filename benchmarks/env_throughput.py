@@ -164,6 +164,12 @@ def train_speed(
         policy_kwargs=dict(net_arch=dict(pi=[width] * layers, qf=critic_arch)),
         **common,
     )
+    models["SAC fused Adam"] = SAC(
+        "MultiInputPolicy",
+        make_modec_env(env_id, **kwargs),
+        policy_kwargs=dict(net_arch=dict(pi=[width] * layers, qf=critic_arch), optimizer_kwargs=dict(fused=True)),
+        **common,
+    )
     sac_flops = input_dim * width + (layers - 1) * width * width + width * 2 * action_dim
     rates: dict[str, list[float]] = {name: [] for name in models}
     for model in models.values():  # fill the buffer with learning_starts random steps (not timed)
@@ -241,10 +247,11 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         "",
         "MoDeC is timed in each phase of its schedule (pretrain: full-mask L_MTRL; joint: + iterative selector and",
         "L_RG; distill: distillation into the one-step selector, actor not trained), SAC with an MLP actor of about",
-        "the same multiply-adds (MACs) as MoDeC's full-mask actor and the same critic. The ratio columns are MoDeC / SAC.",
+        "the same multiply-adds (MACs) as MoDeC's full-mask actor and the same critic, with SB3's default optimizer. The",
+        "ratio columns are MoDeC / SAC.",
         "",
     ]
-    phases = [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name != "SAC"] if trained else []
+    phases = [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name.startswith("MoDeC")] if trained else []
     schedules = list(next(iter(trained.values()))["schedule_rates"]) if trained else []
     header = "| env | SAC | " + " | ".join(f"MoDeC {phase} | ratio" for phase in phases + schedules)
     lines += [header + " | actors (MACs) | critic |", "|---|---:|" + "---:|---:|" * len(phases + schedules) + "---|---|"]
@@ -256,6 +263,19 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
             f"| {ENVS[name][0]} | {medians['SAC']:.1f} | {cells} | MoDeC {result['modec_arch']} ({result['modec_flops']:,}); "
             f"SAC MLP {result['sac_arch']} ({result['sac_flops']:,}) | {result['critic']} |"
         )
+    lines += [
+        "",
+        "The same MoDeC rates against SAC with `optimizer_kwargs=dict(fused=True)` (SB3's SAC with the fused Adam that",
+        "the package's policies use by default, sb3_modec/common/optimizers.py; its temperature optimizer stays SB3's):",
+        "",
+        "| env | SAC fused Adam | " + " | ".join(f"{phase} ratio" for phase in phases + schedules) + " |",
+        "|---|---:|" + "---:|" * len(phases + schedules),
+    ]
+    for name, result in trained.items():
+        medians = result["medians"]
+        fused = medians["SAC fused Adam"]
+        rates = [medians["MoDeC " + phase] for phase in phases] + list(result["schedule_rates"].values())
+        lines.append(f"| {ENVS[name][0]} | {fused:.1f} | " + " | ".join(f"{rate / fused:.2f}" for rate in rates) + " |")
     if schedules:
         lines += [
             "",
