@@ -251,7 +251,11 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         "ratio columns are MoDeC / SAC.",
         "",
     ]
-    phases = [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name.startswith("MoDeC")] if trained else []
+    phases = (
+        [name.split(" ", 1)[1] for name in next(iter(trained.values()))["medians"] if name.startswith("MoDeC")]
+        if trained
+        else []
+    )
     schedules = list(next(iter(trained.values()))["schedule_rates"]) if trained else []
     header = "| env | SAC | " + " | ".join(f"MoDeC {phase} | ratio" for phase in phases + schedules)
     lines += [header + " | actors (MACs) | critic |", "|---|---:|" + "---:|---:|" * len(phases + schedules) + "---|---|"]

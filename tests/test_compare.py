@@ -2,6 +2,7 @@
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -9,9 +10,11 @@ import yaml
 
 pytest.importorskip("ray")
 
+import sb3_modec.compare.aggregate as aggregate_module
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
-from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins, uncontested_rows
+from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, reference_wins, uncontested_rows
 from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, run_fields, trial_specs
+from sb3_modec.devices import load_device
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
 
@@ -174,6 +177,8 @@ DSNET = str(ZOO_CONFIGS / "dsnet.yml")
             {"env": "sb3_modec/MetaWorld-MT1-v0", "methods": {"X": {"algo": "d2nn", "config": D2NN, "targets": [8]}}},
             "has no entry for sb3_modec/MetaWorld-MT1-v0",
         ),
+        ({"budget_range": "widest"}, r"budget_range must be one of \['reference', 'all'\], got 'widest'"),
+        ({"budget_range": "all", "budgets": [1.0, 2.0]}, "budget_range applies to derived budgets only"),
     ],
 )
 def test_malformed_experiment_fails_before_any_trial(tmp_path, changes, message):
@@ -190,3 +195,25 @@ def test_missing_env_key_is_named(tmp_path):
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ValueError, match="missing key 'env'"):
         load_experiment(path)
+
+
+@pytest.mark.parametrize("budget_range, expected", [(None, None), ("reference", None), ("all", "all")])
+def test_budget_range_chooses_whose_calibration_derives_the_budgets(tmp_path, monkeypatch, budget_range, expected):
+    """``budget_range: all`` derives the budgets over every adaptive method's range (evaluate's ``--reference all``);
+    by default over the reference method's, which evaluate_seeds puts first."""
+    changes = {} if budget_range is None else {"budget_range": budget_range}
+    experiment = load_experiment(write_experiment(tmp_path, **changes))
+    assert experiment.budget_range == (budget_range or "reference")
+    calls = []
+
+    def fake_evaluate(methods, *args, **kwargs):
+        calls.append(([method.name for method in methods], kwargs["reference"]))
+        results = synthetic_results(0, {1.0: (2, None, None)})
+        results.budgets = {load_device("orin").label: [1.0]}  # as evaluate_constrained names a device
+        return results
+
+    methods = [SimpleNamespace(name=name) for name in ("random modules", "MoDeC", "D2NN")]
+    monkeypatch.setattr(aggregate_module, "load_models", lambda experiment, finished, seed, output: methods)
+    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
+    assert calls == [(["MoDeC", "random modules", "D2NN"], expected)]

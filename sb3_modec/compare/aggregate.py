@@ -5,7 +5,8 @@ budgets, episodes and start states (the experiment's ``eval_seed``), each method
 ``evaluate`` does it. The evaluation runs in the driver, one model at a time and not as parallel Ray tasks: a host
 device times real passes, and passes timed side by side on shared cores would measure each other.
 
-Derived budgets come from the first seed's calibration of the experiment's reference method, and are then given to
+Derived budgets come from the first seed's calibration of the experiment's reference method (``budget_range:
+all``: of every adaptive method, spanning their union, as ``evaluate --reference all`` does), and are then given to
 every other seed, so that all seeds' cells line up.
 
 Aggregation: per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval
@@ -28,7 +29,7 @@ from scipy import stats
 
 from sb3_modec.compare.experiment import Experiment, slug
 from sb3_modec.compare.trials import MODEL_FILE, TrialSpec
-from sb3_modec.evaluation.constrained import evaluate_constrained
+from sb3_modec.evaluation.constrained import ALL_METHODS, evaluate_constrained
 from sb3_modec.evaluation.methods import EvaluationMethod, Method
 from sb3_modec.evaluation.models import load_methods
 from sb3_modec.evaluation.report import MISSING, format_budget, format_flops
@@ -181,6 +182,7 @@ def evaluate_seeds(
             seed=experiment.eval_seed,
             progress_bar=progress_bar,
             env_kwargs=experiment.env_kwargs,
+            reference=ALL_METHODS if experiment.budget_range == "all" else None,
             check_feasible=experiment.budgets is not None or not results,  # derived: another seed's K = 1 may not fit
         )
         if budgets is None:  # derived from the first seed's reference calibration, then fixed for the others

@@ -8,6 +8,7 @@ An experiment is one YAML mapping (see ``experiments/`` at the top of the reposi
     devices: [orin, xavier_nx, nano, host:onnx]
     budgets: derived                  # or a list of ms for every device, or {device name: [ms, ...]}
     num_budgets: 5                    # budgets per device when derived
+    budget_range: reference           # derived budgets span the reference's calibrated range, or "all": every method's
     episodes: 30                      # evaluation episodes per cell
     eval_seed: 0                      # seed of the evaluation's first reset: the same start states for every model
     reference: MoDeC                  # the method the tables compare against (default: the first one)
@@ -61,11 +62,15 @@ EXPERIMENT_KEYS = {
     "episodes",
     "eval_seed",
     "reference",
+    "budget_range",
     "methods",
     "env_kwargs",
     "report_latency",
 }
 METHOD_KEYS = {"algo", "config", "hyperparams", "selector", "targets"}
+#: Values of ``budget_range``: derived budgets over the reference method's calibrated range, or over the range of
+#: every adaptive method (``evaluate --reference all``)
+BUDGET_RANGES = ("reference", "all")
 
 
 @dataclass(frozen=True)
@@ -146,6 +151,7 @@ class Experiment:
     episodes: int = 30
     eval_seed: int = 0
     reference: str = ""
+    budget_range: str = "reference"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     report_latency: bool = False
 
@@ -328,6 +334,12 @@ def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]
     reference = str(data.get("reference", methods[0].name))
     if reference not in {method.name for method in methods}:
         _fail(path, f"reference {reference!r} is not one of the methods {[method.name for method in methods]}")
+    budget_range = str(data.get("budget_range", "reference"))
+    if budget_range not in BUDGET_RANGES:
+        _fail(path, f"budget_range must be one of {list(BUDGET_RANGES)}, got {data['budget_range']!r}")
+    budgets = _budgets(path, data.get("budgets"), device_names)
+    if "budget_range" in data and budgets is not None:
+        _fail(path, "budget_range applies to derived budgets only: remove it or set budgets: derived")
     return Experiment(
         name=path.stem,
         env=str(data["env"]),
@@ -335,11 +347,12 @@ def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]
         seeds=seeds,
         devices=devices,
         methods=methods,
-        budgets=_budgets(path, data.get("budgets"), device_names),
+        budgets=budgets,
         num_budgets=int(data.get("num_budgets", 5)),
         episodes=int(data.get("episodes", 30)),
         eval_seed=int(data.get("eval_seed", 0)),
         reference=reference,
+        budget_range=budget_range,
         env_kwargs=dict(data.get("env_kwargs") or {}),
         report_latency=bool(data.get("report_latency", False)),
     )

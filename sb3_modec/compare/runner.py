@@ -150,6 +150,17 @@ def _report(
         f"seeds {experiment.seeds}.",
         f"- Evaluation: {experiment.episodes} episodes per cell and seed, start states from seed {experiment.eval_seed}, "
         f"seeds evaluated {sorted(per_seed)}, {evaluation_s:.0f} s wall clock.",
+        "- Budgets: "
+        + (
+            "given in the experiment file."
+            if experiment.budgets is not None
+            else f"{experiment.num_budgets} per device, derived from the first seed's calibration "
+            + (
+                "of every adaptive method (the union of their ranges)."
+                if experiment.budget_range == "all"
+                else f"of the reference method ({experiment.reference}'s range)."
+            )
+        ),
         "- Success: mean over seeds ± 95% CI of that mean (Student t over the seeds); FLOPs: multiply-adds of the "
         "pass; violation: steps over the budget (the previous action is applied). `-`: budget below what K = 1 "
         "needs on the method's calibration; `no model`: no per-condition model fits the budget; `not trained`: "
