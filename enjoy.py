@@ -8,15 +8,40 @@ wrappers included), so no ``-conf`` is needed, and it prints the success rate of
 final ``info["is_success"]`` (set by :class:`sb3_modec.common.wrappers.SuccessInfoWrapper`). rl-zoo renders with
 ``render_mode="human"`` unless ``--no-render`` is given; for an env that has no human rendering (the toy env)
 this script adds ``--no-render``.
+
+rl-zoo's enjoy loads its own off-policy algorithms (by name: sac, td3, ...) with ``buffer_size=1``, as replaying
+needs no replay memory; the package's algorithms are SAC-based but not on that list, so this script gives their
+``load`` the same default (:func:`replay_only`); otherwise loading a model would allocate its whole training buffer
+(1e6 transitions of the Dict observation by default).
 """
 
 import sys
+from typing import Any
 
 import gymnasium as gym
+import rl_zoo3
 from gymnasium.envs.registration import load_env_creator
 from rl_zoo3.enjoy import enjoy
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_modec.zoo import register_in_zoo
+from sb3_modec.zoo import ZOO_ALGORITHMS, register_in_zoo
+
+
+def replay_only(algorithm_class: type[OffPolicyAlgorithm]) -> type[OffPolicyAlgorithm]:
+    """
+    The algorithm class with a ``load`` that builds a one-transition replay buffer unless told otherwise.
+
+    :param algorithm_class: An off-policy algorithm class
+    """
+
+    class ReplayOnly(algorithm_class):  # type: ignore[valid-type, misc]
+        @classmethod
+        def load(cls, path: Any, *args: Any, **kwargs: Any) -> OffPolicyAlgorithm:
+            kwargs.setdefault("buffer_size", 1)
+            return algorithm_class.load(path, *args, **kwargs)
+
+    ReplayOnly.__name__ = ReplayOnly.__qualname__ = algorithm_class.__name__
+    return ReplayOnly
 
 
 def renders_for_humans(env_id: str) -> bool:
@@ -42,5 +67,8 @@ def default_render(argv: list[str]) -> list[str]:
 
 if __name__ == "__main__":
     register_in_zoo()
+    for name in ZOO_ALGORITHMS:
+        if issubclass(rl_zoo3.ALGOS[name], OffPolicyAlgorithm):
+            rl_zoo3.ALGOS[name] = replay_only(rl_zoo3.ALGOS[name])
     sys.argv = default_render(sys.argv)
     enjoy()

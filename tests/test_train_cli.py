@@ -1,5 +1,6 @@
 """rl-zoo users: train.py trains (and tunes) MoDeC, enjoy.py replays what train.py trained; both in subprocesses."""
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -101,3 +102,16 @@ def test_train_py_optimize_writes_a_study_with_trials(tmp_path):
     assert all(trial.state == optuna.trial.TrialState.COMPLETE and trial.value is not None for trial in trials)
     for trial in trials:  # the MoDeC sampler's search space (sb3_modec.zoo), not SAC's alone
         assert {"architecture", "module_width", "learning_rate", "batch_size_pow"} <= set(trial.params)
+
+
+def test_enjoy_py_loads_the_package_algorithms_with_a_one_transition_buffer(trained_run):
+    """rl-zoo's enjoy gives buffer_size=1 only to its own off-policy algorithms; enjoy.py does it for the package's."""
+    spec = importlib.util.spec_from_file_location("enjoy_script", ROOT / "enjoy.py")
+    assert spec is not None and spec.loader is not None
+    enjoy_script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(enjoy_script)
+    saved = next((trained_run / "logs" / "modec").glob("sb3_modec-ToyReach-v0_*/sb3_modec-ToyReach-v0.zip"))
+    replayed = enjoy_script.replay_only(MoDeC).load(saved)
+    assert isinstance(replayed, MoDeC) and replayed.replay_buffer.buffer_size == 1
+    assert MoDeC.load(saved).replay_buffer.buffer_size == MoDeC.load(saved).buffer_size > 1  # a plain load keeps its own
+    assert enjoy_script.replay_only(MoDeC).load(saved, buffer_size=10).replay_buffer.buffer_size == 10
