@@ -1,5 +1,7 @@
 """The baselines' deployment runtimes: the exported folders, actions equal to predict, the choice equal to the policy's."""
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,6 +10,7 @@ import torch as th
 pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip install -e .[runtime]")
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
 
+import onnx
 from budgeted_helpers import SMALL_POLICY
 from test_runtime import run_on_board
 
@@ -16,8 +19,11 @@ from sb3_modec.baselines import D2NN, RLAA, DRNet, DSNet
 from sb3_modec.cli import main
 from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, DRNetRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
+from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
 
 ENV_ID = "sb3_modec/ToyReach-v0"
+#: Action bounds other than [-1, 1]: the graphs' action head rescales and clips
+LOW, HIGH = np.array([-2.0, 0.5], np.float32), np.array([3.0, 1.5], np.float32)
 D2NN_POLICY = dict(module_width=16, routing_width=16, net_arch=[32, 32])
 DRNET_POLICY = dict(node_width=16, gate_width=8, net_arch=[32, 32])
 
@@ -86,16 +92,42 @@ def test_budgeted_runtime_bad_input(budgeted, tmp_path):
         (tmp_path / "gate.onnx").rename(folder / "gate.onnx")
 
 
+def scaled_env() -> gym.Env:
+    """The toy env with the action bounds :data:`LOW`, :data:`HIGH`."""
+    return gym.wrappers.RescaleAction(make_modec_env(ENV_ID), LOW, HIGH)
+
+
 def test_budgeted_runtime_unscales_into_the_action_bounds(tmp_path):
     """Bounds other than [-1, 1]: the graphs' action head unscales tanh(mean) as SB3's predict does."""
-    low, high = np.array([-2.0, 0.5], np.float32), np.array([3.0, 1.5], np.float32)
-    env = gym.wrappers.RescaleAction(make_modec_env(ENV_ID), low, high)
-    model = DSNet("MultiInputPolicy", env, policy_kwargs=SMALL_POLICY, seed=0)
+    model = DSNet("MultiInputPolicy", scaled_env(), policy_kwargs=SMALL_POLICY, seed=0)
     runtime = load_runtime(export_baseline(model.policy, tmp_path / "scaled", check=0).folder)
     for obs in env_observations(16):
         action = runtime.predict(obs)
         np.testing.assert_allclose(action, model.predict(obs, deterministic=True)[0], atol=1e-5)
-        assert np.all(action >= low) and np.all(action <= high)
+        assert np.all(action >= LOW) and np.all(action <= HIGH)
+
+
+def graph_operators(path: Path) -> int:
+    """Operators of an exported graph, as MoDeC's test counts them: its nodes other than ``Identity``."""
+    return sum(node.op_type != "Identity" for node in onnx.load(str(path), load_external_data=False).graph.node)
+
+
+def test_budgeted_kernels_are_the_graphs_operators(budgeted, tmp_path):
+    """
+    What the simulated devices model is what the runtime runs: for every configuration, ``num_kernels`` with the
+    gate is the operators of ``gate.onnx`` and of the configuration's graph, with a fixed (or the full)
+    configuration those of its graph alone; with bounds other than [-1, 1] as well (the action head's rescaling).
+    """
+    model, folder = budgeted
+    scaled = type(model)("MultiInputPolicy", scaled_env(), policy_kwargs=SMALL_POLICY, seed=0)
+    scaled_folder = export_baseline(scaled.policy, tmp_path, check=0).folder
+    for policy, exported in ((model.policy, folder), (scaled.policy, scaled_folder)):
+        gate = graph_operators(exported / GATE_FILE)
+        for index in range(policy.num_configurations):
+            actor = graph_operators(exported / configuration_file(index))
+            assert policy.pass_cost(index, "gate").num_kernels == gate + actor, index
+            assert policy.pass_cost(index, "fixed").num_kernels == actor, index
+        assert policy.pass_cost(policy.num_configurations - 1, "full").num_kernels == actor
 
 
 def env_states(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,7 @@ from sb3_modec.common.observations import (
 from sb3_modec.common.optimizers import make_adam
 from sb3_modec.devices.base import PassCost
 from sb3_modec.nets.budget_gate import BudgetGate
+from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
 from sb3_modec.nets.masks import module_budget
 from sb3_modec.nets.slimmable import SlimmableMLP
 
@@ -96,9 +97,15 @@ class ConfigurableActor(BasePolicy):
         return net.param_bytes(width)
 
     def configuration_kernels(self, index: int) -> int:
-        """Operator launches of a pass of configuration ``index`` (the input concatenation, the net, the heads)."""
+        """
+        Operators of configuration ``index``'s graph in the deployment runtime
+        (:func:`~sb3_modec.runtime.baseline_graphs.mlp_actor_graph`; a test checks it against the graph): the input
+        ``Concat``, the net (each linear and ReLU; its output layer is the mean head's ``Gemm``) and the rest of the
+        deterministic action head (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels` less that ``Gemm``).
+        """
         net, _ = self.configuration_net(self.check_configuration(index))
-        return 1 + net.kernel_count() + 2
+        unit_bounds = unit_action_bounds(self.action_space.low.reshape(-1), self.action_space.high.reshape(-1))
+        return 1 + net.kernel_count() + action_head_kernels(unit_bounds) - 1
 
     def get_action_dist_params(
         self, obs: PyTorchObs, configuration: int | th.Tensor | None = None

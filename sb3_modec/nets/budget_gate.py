@@ -104,8 +104,13 @@ class BudgetGate(nn.Module):
         return mlp_flops(self.net)
 
     def kernel_count(self) -> int:
-        """Operator launches of one batch-1 call (each linear and activation, the input and the masked argmax)."""
-        return len(self.net) + 2
+        """
+        Operators of one batch-1 call as the deployment runtime's gate graph runs it
+        (:func:`~sb3_modec.runtime.baseline_graphs.gate_graph`; a test checks it against the graph): K / N from K
+        (``Cast``, ``Reshape``, ``Div``), the input ``Concat``, each linear and activation of the MLP, the feasible
+        row of K (``Sub``, ``Gather``), the masking of the others (``Where``) and the ``ArgMax``.
+        """
+        return 4 + len(self.net) + 4
 
     def param_bytes(self) -> int:
         """Bytes of weights one call reads."""
