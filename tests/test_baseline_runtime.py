@@ -1,5 +1,6 @@
 """The baselines' deployment runtimes: the exported folders, actions equal to predict, the choice equal to the policy's."""
 
+import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -20,6 +21,7 @@ from sb3_modec.cli import main
 from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, DRNetRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
 from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
+from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 #: Action bounds other than [-1, 1]: the graphs' action head rescales and clips
@@ -181,6 +183,25 @@ def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
     finally:
         with th.no_grad():
             last.bias.copy_(saved)
+
+
+def test_d2nn_kernels_are_the_graphs_operators(d2nn, tmp_path):
+    """
+    For every mask the export lists for a session: ``num_kernels`` is the operators of ``control_nodes.onnx`` and
+    of the mask's template, plus 1, the threshold of the logits that the runtime runs in numpy between the two; with
+    bounds other than [-1, 1] as well.
+    """
+    model, folder = d2nn
+    scaled = D2NN("MultiInputPolicy", scaled_env(), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0)
+    scaled_folder = export_baseline(scaled.policy, tmp_path, states=env_states(16), max_templates=0, check=0).folder
+    for policy, exported in ((model.policy, folder), (scaled.policy, scaled_folder)):
+        manifest = json.loads((exported / "manifest.json").read_text())
+        control_nodes = graph_operators(exported / CONTROL_NODES_FILE)
+        for key in manifest["masks"]:
+            mask = th.tensor([float(bit) for bit in key])
+            counts = mask.view(policy.actor.num_layers, -1).sum(1).int().tolist()
+            actor = graph_operators(exported / manifest["templates"]["".join(map(str, counts))])
+            assert policy.pass_cost(mask).num_kernels == control_nodes + actor + 1, key
 
 
 def test_cli_exports_baseline_zips(tmp_path, capsys):

@@ -30,6 +30,7 @@ from sb3_modec.common.observations import (
     check_observation_space,
 )
 from sb3_modec.devices.base import PassCost
+from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
 from sb3_modec.nets.masks import module_budget
 
 
@@ -93,6 +94,15 @@ class PerConditionPolicy(MultiTaskSACPolicy):
         return int(self.actor.mu.in_features) * int(self.action_space.shape[0])  # type: ignore[index]
 
     @property
+    def head_kernels(self) -> int:
+        """
+        Operators of the deployed action head: the mean's ``Gemm``, ``Tanh``, and the rescaling and clip to bounds
+        other than [-1, 1] (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels`).
+        """
+        low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)  # type: ignore[union-attr]
+        return action_head_kernels(unit_action_bounds(low, high))
+
+    @property
     @abstractmethod
     def full_flops(self) -> int:
         """Multiply-adds of the full-capacity pass: the reference of the fractions K / N."""
@@ -107,7 +117,7 @@ class PerConditionPolicy(MultiTaskSACPolicy):
 
     @abstractmethod
     def kernel_count(self, configuration: th.Tensor) -> int:
-        """Operator launches of the batch-1 pass with this configuration."""
+        """Operators of the batch-1 pass with this configuration, as the method's deployment runtime runs it."""
 
     @abstractmethod
     def param_bytes(self, configuration: th.Tensor) -> int:

@@ -165,8 +165,17 @@ class D2NNPolicy(PerConditionPolicy):
         return mlp_flops(self.control_nodes.net) + self.actor.base_net.flops(configuration.cpu()) + self.head_flops
 
     def kernel_count(self, configuration: th.Tensor) -> int:
-        """Operator launches: the masked net, the heads, the control nodes' MLP, input concat and threshold."""
-        return self.actor.base_net.kernel_count(configuration.cpu()) + 2 + len(self.control_nodes.net) + 2
+        """
+        Operators of the batch-1 pass with this module mask as the deployment runtime runs it
+        (:mod:`sb3_modec.runtime.d2nn`; a test checks it against the graphs): the control nodes' graph (the input
+        ``Concat``, each linear and activation), the threshold of their logits (``logits > 0``: one operator, run in
+        numpy between the two graphs), then the mask's actor graph (the masked net's template and the action head,
+        as MoDeC's :meth:`~sb3_modec.modec.policies.MoDeCPolicy.pass_cost` counts them).
+
+        :param configuration: (N,) module mask
+        """
+        control_nodes = 1 + len(self.control_nodes.net) + 1
+        return control_nodes + self.actor.base_net.kernel_count(configuration.cpu()) + self.head_kernels
 
     def param_bytes(self, configuration: th.Tensor) -> int:
         """Bytes of weights read: the masked net's and the control nodes'."""
