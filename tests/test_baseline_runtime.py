@@ -22,6 +22,8 @@ from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, DRNetRuntime, Modula
 from sb3_modec.runtime.baseline_export import export_baseline
 from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
 from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE
+from sb3_modec.runtime.drnet import STEM_FILE, used_edges
+from sb3_modec.runtime.drnet_graphs import pattern_key
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 #: Action bounds other than [-1, 1]: the graphs' action head rescales and clips
@@ -253,6 +255,42 @@ def test_drnet_runtime_matches_predict_and_the_gates(drnet):
     assert generic.misses == 8 * runtime.num_cells
     with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
         runtime.act(obs["observation"], obs["task"], 17)
+
+
+def assert_drnet_kernels(policy, folder: Path) -> None:
+    """
+    On env states, ``num_kernels`` of the gates the runtime computes is the operators of ``stem.onnx`` and of the
+    cell templates it ran (no generic cell), plus C: the threshold of each cell's logits, run in numpy between them.
+    """
+    manifest, runtime, net = json.loads((folder / "manifest.json").read_text()), load_runtime(folder), policy.actor.net
+    for obs in env_observations(16):
+        gates = runtime.choose(obs["observation"], obs["task"])
+        operators = graph_operators(folder / STEM_FILE) + net.num_cells
+        for cell, cell_gates in enumerate(gates):
+            pattern = pattern_key(used_edges(cell_gates, net.edge_sources, net.edge_targets))
+            tail = "head" if cell == net.num_cells - 1 else "gate"
+            operators += graph_operators(folder / manifest["templates"][pattern][tail])
+        assert policy.pass_cost(th.as_tensor(gates)).num_kernels == operators, gates.astype(int)
+    assert runtime.misses == 0
+
+
+def test_drnet_kernels_are_the_graphs_operators(drnet, tmp_path):
+    """
+    As :func:`assert_drnet_kernels` on the fixture's export, and on exports whose gates are set by their biases: every
+    edge off (each cell the identity), every edge on, and random edges per cell; with bounds other than [-1, 1] too.
+    """
+    assert_drnet_kernels(drnet[0].policy, drnet[1])
+    model = DRNet("MultiInputPolicy", scaled_env(), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0)
+    rng = np.random.default_rng(0)
+    net = model.policy.actor.net
+    settings = [np.full((net.num_cells, net.num_edges), sign) for sign in (-1.0, 1.0)]
+    settings += [rng.choice([-1.0, 1.0], (net.num_cells, net.num_edges)) for _ in range(6)]
+    for index, signs in enumerate(settings):
+        with th.no_grad():
+            for cell, gate in enumerate(net.gates):
+                gate[-1].bias.copy_(th.as_tensor(100 * signs[cell]))
+        report = export_baseline(model.policy, tmp_path / str(index), states=env_states(8), check=0)
+        assert_drnet_kernels(model.policy, report.folder)
 
 
 def assert_runs_on_a_board(model, folder, tmp_path) -> None:

@@ -137,14 +137,20 @@ class DRNetNet(nn.Module):
 
     def kernel_count(self, configuration: th.Tensor) -> int:
         """
-        Operator launches of the batch-1 gated pass: 3 for the input and stem; per cell 4 for the gate MLP and its
-        threshold, one per used edge beyond a node's first (the sums), 2 per active node (matmul, ReLU) and 2 for the
-        cell output when a node ran.
+        Operators of the batch-1 gated pass as the deployment runtime runs it (:mod:`sb3_modec.runtime.drnet`; a test
+        checks it against the graphs), the policy's action head excepted: the input ``Concat``, the stem's ``Gemm``
+        and ReLU; per cell, its gate MLP (each linear and activation, in the graph before the cell's) and the
+        threshold of its logits (``logits > 0``: one operator, run in numpy between the graphs), an ``Add`` per used
+        edge beyond a node's first, a ``Gemm`` and a ReLU per active node and, when a node ran, the cell output
+        ``x + (sum_j n_j) / P`` (an ``Add`` per active node beyond the first, the ``Div``, the residual ``Add``).
+
+        :param configuration: (C, E) gates
         """
         used, active = self.activity(configuration)
-        per_cell_sums = (used.sum(-1) - active.sum(-1)).clamp_min(0)
-        outputs = 2 * (active.sum(-1) > 0).float()
-        return int(3 + 4 * self.num_cells + per_cell_sums.sum().item() + 2 * active.sum().item() + outputs.sum().item())
+        nodes = active.sum(-1)  # every active node reads at least one used edge
+        outputs = (nodes + 1) * (nodes > 0)
+        per_cell = (used.sum(-1) - nodes) + 2 * nodes + outputs
+        return int(3 + self.num_cells * (len(self.gates[0]) + 1) + per_cell.sum().item())
 
     def param_bytes(self, configuration: th.Tensor) -> int:
         """Bytes of weights the batch-1 gated pass reads: the stem, the gates and the active nodes."""

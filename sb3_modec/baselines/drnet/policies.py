@@ -182,8 +182,14 @@ class DRNetPolicy(PerConditionPolicy):
         return self.actor.net.flops(configuration) + self.head_flops
 
     def kernel_count(self, configuration: th.Tensor) -> int:
-        """Operator launches of the batch-1 gated pass (the cells' and the two heads')."""
-        return self.actor.net.kernel_count(configuration) + 2
+        """
+        Operators of the batch-1 gated pass as the deployment runtime runs it: the stem and the cells'
+        (:meth:`~sb3_modec.baselines.drnet.cells.DRNetNet.kernel_count`, a numpy threshold per cell included) and the
+        action head's (:attr:`head_kernels`).
+
+        :param configuration: (C, E) edge gates
+        """
+        return self.actor.net.kernel_count(configuration) + self.head_kernels
 
     def param_bytes(self, configuration: th.Tensor) -> int:
         """Bytes of weights the batch-1 gated pass reads."""
