@@ -1,5 +1,8 @@
 """The baselines' deployment runtimes: the exported folders, actions equal to predict, the choice equal to the policy's."""
 
+import json
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,6 +11,7 @@ import torch as th
 pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip install -e .[runtime]")
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
 
+import onnx
 from budgeted_helpers import SMALL_POLICY
 from test_runtime import run_on_board
 
@@ -16,8 +20,14 @@ from sb3_modec.baselines import D2NN, RLAA, DRNet, DSNet
 from sb3_modec.cli import main
 from sb3_modec.runtime import BudgetedRuntime, D2NNRuntime, DRNetRuntime, ModularRuntime, load_runtime
 from sb3_modec.runtime.baseline_export import export_baseline
+from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
+from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE
+from sb3_modec.runtime.drnet import STEM_FILE, used_edges
+from sb3_modec.runtime.drnet_graphs import pattern_key
 
 ENV_ID = "sb3_modec/ToyReach-v0"
+#: Action bounds other than [-1, 1]: the graphs' action head rescales and clips
+LOW, HIGH = np.array([-2.0, 0.5], np.float32), np.array([3.0, 1.5], np.float32)
 D2NN_POLICY = dict(module_width=16, routing_width=16, net_arch=[32, 32])
 DRNET_POLICY = dict(node_width=16, gate_width=8, net_arch=[32, 32])
 
@@ -86,16 +96,42 @@ def test_budgeted_runtime_bad_input(budgeted, tmp_path):
         (tmp_path / "gate.onnx").rename(folder / "gate.onnx")
 
 
+def scaled_env() -> gym.Env:
+    """The toy env with the action bounds :data:`LOW`, :data:`HIGH`."""
+    return gym.wrappers.RescaleAction(make_modec_env(ENV_ID), LOW, HIGH)
+
+
 def test_budgeted_runtime_unscales_into_the_action_bounds(tmp_path):
     """Bounds other than [-1, 1]: the graphs' action head unscales tanh(mean) as SB3's predict does."""
-    low, high = np.array([-2.0, 0.5], np.float32), np.array([3.0, 1.5], np.float32)
-    env = gym.wrappers.RescaleAction(make_modec_env(ENV_ID), low, high)
-    model = DSNet("MultiInputPolicy", env, policy_kwargs=SMALL_POLICY, seed=0)
+    model = DSNet("MultiInputPolicy", scaled_env(), policy_kwargs=SMALL_POLICY, seed=0)
     runtime = load_runtime(export_baseline(model.policy, tmp_path / "scaled", check=0).folder)
     for obs in env_observations(16):
         action = runtime.predict(obs)
         np.testing.assert_allclose(action, model.predict(obs, deterministic=True)[0], atol=1e-5)
-        assert np.all(action >= low) and np.all(action <= high)
+        assert np.all(action >= LOW) and np.all(action <= HIGH)
+
+
+def graph_operators(path: Path) -> int:
+    """Operators of an exported graph, as MoDeC's test counts them: its nodes other than ``Identity``."""
+    return sum(node.op_type != "Identity" for node in onnx.load(str(path), load_external_data=False).graph.node)
+
+
+def test_budgeted_kernels_are_the_graphs_operators(budgeted, tmp_path):
+    """
+    What the simulated devices model is what the runtime runs: for every configuration, ``num_kernels`` with the
+    gate is the operators of ``gate.onnx`` and of the configuration's graph, with a fixed (or the full)
+    configuration those of its graph alone; with bounds other than [-1, 1] as well (the action head's rescaling).
+    """
+    model, folder = budgeted
+    scaled = type(model)("MultiInputPolicy", scaled_env(), policy_kwargs=SMALL_POLICY, seed=0)
+    scaled_folder = export_baseline(scaled.policy, tmp_path, check=0).folder
+    for policy, exported in ((model.policy, folder), (scaled.policy, scaled_folder)):
+        gate = graph_operators(exported / GATE_FILE)
+        for index in range(policy.num_configurations):
+            actor = graph_operators(exported / configuration_file(index))
+            assert policy.pass_cost(index, "gate").num_kernels == gate + actor, index
+            assert policy.pass_cost(index, "fixed").num_kernels == actor, index
+        assert policy.pass_cost(policy.num_configurations - 1, "full").num_kernels == actor
 
 
 def env_states(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +187,25 @@ def test_d2nn_runtime_keeps_one_module_when_the_nodes_keep_none(d2nn, tmp_path):
             last.bias.copy_(saved)
 
 
+def test_d2nn_kernels_are_the_graphs_operators(d2nn, tmp_path):
+    """
+    For every mask the export lists for a session: ``num_kernels`` is the operators of ``control_nodes.onnx`` and
+    of the mask's template, plus 1, the threshold of the logits that the runtime runs in numpy between the two; with
+    bounds other than [-1, 1] as well.
+    """
+    model, folder = d2nn
+    scaled = D2NN("MultiInputPolicy", scaled_env(), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0)
+    scaled_folder = export_baseline(scaled.policy, tmp_path, states=env_states(16), max_templates=0, check=0).folder
+    for policy, exported in ((model.policy, folder), (scaled.policy, scaled_folder)):
+        manifest = json.loads((exported / "manifest.json").read_text())
+        control_nodes = graph_operators(exported / CONTROL_NODES_FILE)
+        for key in manifest["masks"]:
+            mask = th.tensor([float(bit) for bit in key])
+            counts = mask.view(policy.actor.num_layers, -1).sum(1).int().tolist()
+            actor = graph_operators(exported / manifest["templates"]["".join(map(str, counts))])
+            assert policy.pass_cost(mask).num_kernels == control_nodes + actor + 1, key
+
+
 def test_cli_exports_baseline_zips(tmp_path, capsys):
     """``export`` takes a baseline's zip (a per-condition model's too: one zip, one folder) and checks it."""
     dsnet = DSNet("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0)
@@ -200,6 +255,42 @@ def test_drnet_runtime_matches_predict_and_the_gates(drnet):
     assert generic.misses == 8 * runtime.num_cells
     with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
         runtime.act(obs["observation"], obs["task"], 17)
+
+
+def assert_drnet_kernels(policy, folder: Path) -> None:
+    """
+    On env states, ``num_kernels`` of the gates the runtime computes is the operators of ``stem.onnx`` and of the
+    cell templates it ran (no generic cell), plus C: the threshold of each cell's logits, run in numpy between them.
+    """
+    manifest, runtime, net = json.loads((folder / "manifest.json").read_text()), load_runtime(folder), policy.actor.net
+    for obs in env_observations(16):
+        gates = runtime.choose(obs["observation"], obs["task"])
+        operators = graph_operators(folder / STEM_FILE) + net.num_cells
+        for cell, cell_gates in enumerate(gates):
+            pattern = pattern_key(used_edges(cell_gates, net.edge_sources, net.edge_targets))
+            tail = "head" if cell == net.num_cells - 1 else "gate"
+            operators += graph_operators(folder / manifest["templates"][pattern][tail])
+        assert policy.pass_cost(th.as_tensor(gates)).num_kernels == operators, gates.astype(int)
+    assert runtime.misses == 0
+
+
+def test_drnet_kernels_are_the_graphs_operators(drnet, tmp_path):
+    """
+    As :func:`assert_drnet_kernels` on the fixture's export, and on exports whose gates are set by their biases: every
+    edge off (each cell the identity), every edge on, and random edges per cell; with bounds other than [-1, 1] too.
+    """
+    assert_drnet_kernels(drnet[0].policy, drnet[1])
+    model = DRNet("MultiInputPolicy", scaled_env(), target_budget=16, policy_kwargs=DRNET_POLICY, seed=0)
+    rng = np.random.default_rng(0)
+    net = model.policy.actor.net
+    settings = [np.full((net.num_cells, net.num_edges), sign) for sign in (-1.0, 1.0)]
+    settings += [rng.choice([-1.0, 1.0], (net.num_cells, net.num_edges)) for _ in range(6)]
+    for index, signs in enumerate(settings):
+        with th.no_grad():
+            for cell, gate in enumerate(net.gates):
+                gate[-1].bias.copy_(th.as_tensor(100 * signs[cell]))
+        report = export_baseline(model.policy, tmp_path / str(index), states=env_states(8), check=0)
+        assert_drnet_kernels(model.policy, report.folder)
 
 
 def assert_runs_on_a_board(model, folder, tmp_path) -> None:
