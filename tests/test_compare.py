@@ -51,6 +51,9 @@ def write_experiment(folder: Path, **changes) -> Path:
     return path
 
 
+# A local Ray, 3 trainings in its worker processes, the evaluation and a rerun: 2-4 min on the 2-core machine when
+# nothing else runs, and past the suite's 5-min default when other jobs share the cores (a CI run timed out at 300 s)
+@pytest.mark.timeout(900)
 def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     path = write_experiment(tmp_path)
     output = tmp_path / "out"
