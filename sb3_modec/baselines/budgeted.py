@@ -40,7 +40,7 @@ from sb3_modec.common.observations import (
 from sb3_modec.common.optimizers import make_adam
 from sb3_modec.devices.base import PassCost
 from sb3_modec.nets.budget_gate import BudgetGate
-from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
+from sb3_modec.nets.deployed_pass import action_head_kernels
 from sb3_modec.nets.masks import module_budget
 from sb3_modec.nets.slimmable import SlimmableMLP
 
@@ -104,8 +104,7 @@ class ConfigurableActor(BasePolicy):
         deterministic action head (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels` less that ``Gemm``).
         """
         net, _ = self.configuration_net(self.check_configuration(index))
-        unit_bounds = unit_action_bounds(self.action_space.low.reshape(-1), self.action_space.high.reshape(-1))
-        return 1 + net.kernel_count() + action_head_kernels(unit_bounds) - 1
+        return 1 + net.kernel_count() + action_head_kernels(self.action_space.low, self.action_space.high) - 1
 
     def get_action_dist_params(
         self, obs: PyTorchObs, configuration: int | th.Tensor | None = None

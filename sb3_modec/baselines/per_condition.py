@@ -30,7 +30,7 @@ from sb3_modec.common.observations import (
     check_observation_space,
 )
 from sb3_modec.devices.base import PassCost
-from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
+from sb3_modec.nets.deployed_pass import action_head_kernels
 from sb3_modec.nets.masks import module_budget
 
 
@@ -99,8 +99,7 @@ class PerConditionPolicy(MultiTaskSACPolicy):
         Operators of the deployed action head: the mean's ``Gemm``, ``Tanh``, and the rescaling and clip to bounds
         other than [-1, 1] (:func:`~sb3_modec.nets.deployed_pass.action_head_kernels`).
         """
-        low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)  # type: ignore[union-attr]
-        return action_head_kernels(unit_action_bounds(low, high))
+        return action_head_kernels(self.action_space.low, self.action_space.high)  # type: ignore[union-attr]
 
     @property
     @abstractmethod

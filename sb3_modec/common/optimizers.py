@@ -2,9 +2,9 @@
 
 PyTorch's default Adam on the CPU updates each parameter tensor with a chain of element-wise operators (about ten
 passes over the tensor and its two moments). ``fused=True`` does the same update in one kernel per tensor (CPU since
-torch 2.4, CUDA and MPS) and gives the same numbers up to float rounding. In an SAC gradient step of the package's
-4 x 4-module actor the default Adam steps were a fifth of the step's time on the CPU (docs/results/throughput.md
-measures the whole step with each), so every optimizer of the package takes the fused kernel unless the user chose
+torch 2.4, CUDA and MPS) and gives the same numbers up to float rounding. On the CPU the default kernel's steps are a
+large share of an SAC gradient step of the package's actor (docs/results/throughput.md measures the whole step with
+each kernel), so every optimizer of the package takes the fused kernel unless the user chose
 the implementation: the policies' actor and critic optimizers (:func:`default_optimizer_kwargs`) and the extra
 optimizers of the algorithms (temperatures, selectors, gates: :func:`make_adam`).
 """

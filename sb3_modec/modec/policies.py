@@ -35,7 +35,7 @@ from sb3_modec.common.observations import (
 from sb3_modec.devices.adapter import ON_INFEASIBLE, DeviceAdapter
 from sb3_modec.devices.base import PassCost
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
-from sb3_modec.nets.deployed_pass import action_head_kernels, unit_action_bounds
+from sb3_modec.nets.deployed_pass import action_head_kernels
 from sb3_modec.nets.masks import collapse_mask, module_budget, random_mask
 from sb3_modec.nets.selectors import IterativeModuleSelector, OneStepModuleSelector
 from sb3_modec.nets.soft_modular import SoftModularNet
@@ -371,8 +371,7 @@ class MoDeCPolicy(MultiTaskSACPolicy):
         head = net.module_width * int(self.action_space.shape[0])  # the deterministic action's mean head
         flops = net.flops(mask) + head
         # the operators of the deployment runtime's graph for this mask, action head included
-        unit_bounds = unit_action_bounds(self.action_space.low.reshape(-1), self.action_space.high.reshape(-1))
-        kernels = net.kernel_count(mask) + action_head_kernels(unit_bounds)
+        kernels = net.kernel_count(mask) + action_head_kernels(self.action_space.low, self.action_space.high)
         param_bytes = net.param_bytes(mask) + 4 * head
         chooser = {"ims": self.ims_selector, "ms": self.ms_selector}.get(selector)
         if chooser is not None:

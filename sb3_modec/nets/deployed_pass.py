@@ -29,6 +29,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 #: How a layer's (or the final) routed inputs are formed from its sources:
 #: ``"none"``: one distinct source, the input is ReLU(source) (no routing);
 #: ``"full"``: every target from every source, the routing probabilities as they are;
@@ -164,9 +166,15 @@ def unit_action_bounds(low: Sequence[float], high: Sequence[float]) -> bool:
     return all(float(value) == -1.0 for value in low) and all(float(value) == 1.0 for value in high)
 
 
-def action_head_kernels(unit_bounds: bool) -> int:
-    """Operators of the deterministic action head: ``Gemm``, ``Tanh``, and the rescaling and clip to the bounds."""
-    return 2 if unit_bounds else 6
+def action_head_kernels(low: np.ndarray, high: np.ndarray) -> int:
+    """
+    Operators of the deterministic action head: ``Gemm``, ``Tanh``, and the rescaling and clip to bounds other than
+    [-1, 1].
+
+    :param low: The action space's lower bounds (any shape)
+    :param high: Its upper bounds
+    """
+    return 2 if unit_action_bounds(np.reshape(low, -1), np.reshape(high, -1)) else 6
 
 
 def deployed_plan(counts: Sequence[int], num_modules: int) -> DeployedPlan:
