@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +59,7 @@ def summarise(data: dict[str, Any], reference: str) -> str:
         for method in methods:
             flops = [cells[(device["label"], b, method)]["mean_flops"] for b in budgets]
             run = [value for value in flops if value is not None]
-            falls = len(run) >= 2 and all(a <= b * (1 + TOLERANCE) for a, b in zip(run, run[1:])) and run[0] < run[-1]
+            falls = len(run) >= 2 and all(a <= b * (1 + TOLERANCE) for a, b in pairwise(run)) and run[0] < run[-1]
             texts = ["not run" if value is None else f"{value:.0f}" for value in flops]
             verdict = "yes" if falls else ("fewer than 2 cells run" if len(run) < 2 else "no")
             lines.append(f"| {device['label']} | {method} | {', '.join(texts)} | {verdict} |")

@@ -15,6 +15,7 @@ as long as in a loop of their own.) Each cell is the median over rounds x masks 
 from __future__ import annotations
 
 import os
+from itertools import pairwise
 
 # The floor is one single-threaded batch-1 BLAS call per module, as the runtime runs one intra-op thread: pin the BLAS
 # libraries' threads before numpy loads them (a multithreaded BLAS on a shared machine measured many times slower).
@@ -149,7 +150,7 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
 def monotone(values: dict[int, float], tolerance: float = 1.05) -> tuple[bool, list[int]]:
     """Whether each K's median is at most ``tolerance`` x the next K's; the K's where it is not."""
     ks = sorted(values)
-    bad = [k for k, nxt in zip(ks, ks[1:]) if values[k] > tolerance * values[nxt]]
+    bad = [k for k, nxt in pairwise(ks) if values[k] > tolerance * values[nxt]]
     return not bad, bad
 
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from importlib import import_module
-from typing import Any, Callable
+from typing import Any
 
 #: Base architectures (layers x modules per layer) with the same N = 16, so one BudgetWrapper serves all
 ARCHITECTURES = {"2x8": (2, 8), "4x4": (4, 4), "8x2": (8, 2)}

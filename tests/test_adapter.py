@@ -141,7 +141,7 @@ def test_targets_cap_k_across_a_gap(tmp_path):
     adapter, targets = fit_percentile_adapter(samples, 16)
     assert adapter.targets_ms == targets.targets_ms
     budgets = np.linspace(adapter.min_budget_ms, max(targets.targets_ms.values()) * 1.05, 200)
-    for budget, k in zip(budgets, adapter.predict_k(budgets)):
+    for budget, k in zip(budgets, adapter.predict_k(budgets), strict=True):
         assert targets.targets_ms[int(k)] <= budget * (1 + 1e-6) or k == 1
     gap = (targets.targets_ms[1] + targets.targets_ms[2]) / 2
     assert adapter.predict_k(gap) == 1

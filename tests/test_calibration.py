@@ -111,5 +111,5 @@ def test_rollout_states_are_distinct_and_reproducible(model):
     states = rollout_states(model.policy, env, 40, seed=1)
     again = rollout_states(model.policy, env, 40, seed=1)
     assert len({s["observation"].tobytes() for s in states}) == 40
-    assert all(np.array_equal(a["observation"], b["observation"]) for a, b in zip(states, again))
+    assert all(np.array_equal(a["observation"], b["observation"]) for a, b in zip(states, again, strict=True))
     assert len({int(np.argmax(s["task"])) for s in states}) == 4  # the episodes cover every task of the toy env

@@ -140,7 +140,7 @@ def test_adapter_violation_rate_on_held_out_samples():
         budgets = derive_budgets(adapter)
         ks = [adapter.predict_k(budget) for budget in budgets]
         rates = []
-        for budget, k in zip(budgets, ks):
+        for budget, k in zip(budgets, ks, strict=True):
             latencies = [held_out.latency_ms(factory(k)[0], no_op) for _ in range(1000)]
             rates.append(np.mean(np.array(latencies) > budget))
         assert np.mean(rates) <= 0.01 and max(rates) <= 0.02, (seed, rates)

@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import time
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -209,7 +210,7 @@ def test_modelled_latency_follows_k_on_every_profile(width):
         device = load_device(name)
         assert device.simulated and "(simulated)" in device.label
         means = [np.mean([device.expected_latency_ms(cost) for cost in costs[k]]) for k in range(1, 17)]
-        assert all(earlier <= 1.05 * later for earlier, later in zip(means, means[1:])), (name, means)
+        assert all(earlier <= 1.05 * later for earlier, later in pairwise(means)), (name, means)
         assert means[-1] > 2 * means[0], (name, means)
         full = device.expected_latency_ms(policy.pass_cost(th.ones(16), "full"))
         assert means[3] < full, (name, means[3], full)

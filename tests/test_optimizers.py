@@ -32,12 +32,12 @@ def test_fused_adam_takes_the_steps_of_the_default_adam():
     assert fused(optimizers[0]) and not fused(optimizers[1])
     data = th.randn(64, 5)
     for _ in range(20):
-        for model, optimizer in zip((net, copy), optimizers):
+        for model, optimizer in zip((net, copy), optimizers, strict=True):
             loss = model(data).pow(2).mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-    for a, b in zip(net.parameters(), copy.parameters()):
+    for a, b in zip(net.parameters(), copy.parameters(), strict=True):
         assert th.allclose(a, b, atol=1e-5)
     assert not th.allclose(net[0].weight, th.nn.Linear(5, 16).weight)  # the steps moved the weights
 

@@ -62,13 +62,13 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
     runtime = ModularRuntime(exported)
     masks = [runtime.select(obs["observation"], obs["task"], int(obs["budget"][0])) for obs in observations]
     runtime.prepare(masks[:48])  # half the masks on specialised sessions, the others (maybe) on the generic graph
-    for obs, mask in zip(observations, masks):
+    for obs, mask in zip(observations, masks, strict=True):
         assert mask.sum() == int(obs["budget"][0])
         expected = model.predict(obs, deterministic=True)[0]
         np.testing.assert_allclose(runtime.predict(obs), expected, atol=1e-5)
     assert runtime.calls == 96 and runtime.misses <= 48
     onnx_selector = ModularRuntime(exported, masks=[], selector="onnx")  # the selector graph picks the same masks
-    for obs, mask in zip(observations, masks):
+    for obs, mask in zip(observations, masks, strict=True):
         np.testing.assert_array_equal(onnx_selector.select(obs["observation"], obs["task"], int(obs["budget"][0])), mask)
     with pytest.warns(UserWarning, match="no specialised session"):  # a mask without a session: generic graph
         bare = ModularRuntime(exported, masks=[])

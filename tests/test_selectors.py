@@ -131,7 +131,7 @@ def test_reptile_moves_the_weights_by_epsilon_of_the_inner_update(epsilon):
     outer = copy.deepcopy(selector)
     losses = reptile_step(outer, th.optim.SGD(outer.parameters(), lr=0.1), batches, epsilon=epsilon)
     assert len(losses) == 3
-    for start, full_update, stepped in zip(selector.parameters(), inner.parameters(), outer.parameters()):
+    for start, full_update, stepped in zip(selector.parameters(), inner.parameters(), outer.parameters(), strict=True):
         assert th.allclose(stepped - start, epsilon * (full_update - start), atol=1e-6)
         assert not th.allclose(full_update, start)
 

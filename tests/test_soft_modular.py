@@ -1,3 +1,5 @@
+from itertools import pairwise
+
 import pytest
 import torch as th
 
@@ -160,7 +162,7 @@ def test_flops_monotone_in_k_and_modules_dominate():
     flops = []
     for k in range(1, n + 1):
         flops.append(net.flops(top_k_mask(th.rand(1, n), th.tensor([k]))[0]))
-    assert all(later > earlier for earlier, later in zip(flops, flops[1:]))
+    assert all(later > earlier for earlier, later in pairwise(flops))
     assert flops[-1] == net.flops()
     assert flops[n // 4 - 1] <= 0.4 * flops[-1]
 

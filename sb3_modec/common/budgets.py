@@ -16,6 +16,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import Optional
 
 import numpy as np
@@ -70,7 +71,7 @@ class ScheduledBudget(MovingBudget):
         if not points or points[0][0] != 0:
             raise ValueError(f"a budget schedule needs points (step, ms) starting at step 0, got {list(points)}")
         steps = [step for step, _ in points]
-        if any(b <= a for a, b in zip(steps, steps[1:])):
+        if any(b <= a for a, b in pairwise(steps)):
             raise ValueError(f"budget schedule steps must increase strictly, got {steps}")
         if any(not budget > 0 for _, budget in points):
             raise ValueError(f"scheduled budgets must be > 0 ms, got {[budget for _, budget in points]}")

@@ -5,7 +5,8 @@ from __future__ import annotations
 import platform
 import statistics
 import time
-from typing import Callable, Union
+from collections.abc import Callable
+from typing import Union
 
 import torch as th
 

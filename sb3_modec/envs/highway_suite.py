@@ -247,7 +247,7 @@ class HighwaySuiteEnv(MultiTaskEnv):
 
         self.scenarios = [SCENARIOS[name] for name in names]
         self.task_envs: list[AbstractEnv] = []
-        for name, scenario in zip(names, self.scenarios):
+        for name, scenario in zip(names, self.scenarios, strict=True):
             config = suite_config(name, int(vehicles_observed), int(policy_frequency))
             if duration is not None:
                 config["duration"] = duration
@@ -261,7 +261,7 @@ class HighwaySuiteEnv(MultiTaskEnv):
             self.task_envs.append(scenario.env_class(config=config, render_mode=render_mode))
 
         shape = (int(vehicles_observed) * len(FEATURES),)
-        for name, env in zip(names, self.task_envs):
+        for name, env in zip(names, self.task_envs, strict=True):
             if env.observation_space.shape != (int(vehicles_observed), len(FEATURES)):
                 raise ValueError(
                     f"Scenario {name!r} has observation shape {env.observation_space.shape}, expected "

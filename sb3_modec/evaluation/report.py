@@ -218,7 +218,7 @@ def plot_success_vs_budget(results: ConstrainedResults, path: Union[str, Path]) 
     :param path: PNG file to write
     """
     figure, axes = _figure(len(results.budgets))
-    for axis, (device, budgets) in zip(axes, results.budgets.items()):
+    for axis, (device, budgets) in zip(axes, results.budgets.items(), strict=True):
         for method in results.methods:
             cells = [results.cell(device, budget, method) for budget in budgets if not isinstance(budget, MovingBudget)]
             points = [(cell.budget_ms, cell.episodes) for cell in cells if cell.episodes is not None]
@@ -247,7 +247,7 @@ def plot_latency_vs_k(results: ConstrainedResults, path: Union[str, Path]) -> No
 
     devices = list(results.devices)
     figure, axes = _figure(len(devices))
-    for axis, device in zip(axes, devices):
+    for axis, device in zip(axes, devices, strict=True):
         for calibration in (c for c in results.calibrations if c.device == device):
             samples = np.array(calibration.samples)
             ks = np.unique(samples[:, 0])

@@ -243,6 +243,6 @@ def reptile_step(
         optimizer.step()
         losses.append(loss.item())
     with th.no_grad():
-        for parameter, start in zip(selector.parameters(), initial):
+        for parameter, start in zip(selector.parameters(), initial, strict=True):
             parameter.copy_(start + epsilon * (parameter - start))  # eq. 11
     return losses

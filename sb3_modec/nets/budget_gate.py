@@ -10,6 +10,7 @@ never picked, whatever the gate's weights.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import pairwise
 
 import torch as th
 from sb3_contrib.common.maskable.distributions import MaskableCategoricalDistribution
@@ -37,7 +38,7 @@ class BudgetGate(nn.Module):
         if num_budgets < 1:
             raise ValueError(f"num_budgets N must be >= 1, got {num_budgets}")
         choice_flops = [int(flops) for flops in choice_flops]
-        if len(choice_flops) < 1 or any(b <= a for a, b in zip(choice_flops, choice_flops[1:])):
+        if len(choice_flops) < 1 or any(b <= a for a, b in pairwise(choice_flops)):
             raise ValueError(f"choice_flops must be a non-empty list of strictly increasing costs, got {choice_flops}")
         self.num_tasks = num_tasks
         self.num_budgets = num_budgets

@@ -136,7 +136,7 @@ class DeployedPlan:
         total = 2 + sum(self.counts)
         if self.routing_heads > 0:
             total += 5 + sum(self._head_kernels(head) for head in range(self.routing_heads))
-        for index, (step, relu) in enumerate(zip(self.steps, self.relu_inputs())):
+        for index, (step, relu) in enumerate(zip(self.steps, self.relu_inputs(), strict=True)):
             if step.mixing == "none":
                 total += int(relu)
                 continue

@@ -10,6 +10,7 @@ switchable batch norm is not needed.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import pairwise
 
 import torch as th
 from torch import nn
@@ -31,17 +32,17 @@ class SlimmableMLP(nn.Module):
         ratios = [float(ratio) for ratio in width_ratios]
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden must be a non-empty list of widths >= 1, got {list(hidden)}")
-        if not ratios or ratios[-1] != 1.0 or any(b <= a for a, b in zip(ratios, ratios[1:])) or ratios[0] <= 0:
+        if not ratios or ratios[-1] != 1.0 or any(b <= a for a, b in pairwise(ratios)) or ratios[0] <= 0:
             raise ValueError(f"width_ratios must increase strictly within (0, 1] and end with 1.0, got {ratios}")
         self.input_dim = input_dim
         self.hidden = [int(width) for width in hidden]
         self.output_dim = output_dim
         self.width_ratios = ratios
         self.layers = nn.ModuleList()
-        for width_in, width_out in zip([input_dim, *self.hidden], [*self.hidden, output_dim]):
+        for width_in, width_out in zip([input_dim, *self.hidden], [*self.hidden, output_dim], strict=True):
             self.layers.append(nn.Linear(width_in, width_out))
         self._widths = [[max(1, round(ratio * width)) for width in self.hidden] for ratio in ratios]
-        for narrow, wide in zip(self._widths, self._widths[1:]):
+        for narrow, wide in pairwise(self._widths):
             if narrow == wide:
                 raise ValueError(f"width_ratios {ratios} give the same hidden widths {narrow} twice: use fewer ratios")
 
@@ -63,14 +64,14 @@ class SlimmableMLP(nn.Module):
     def _shapes(self, index: int) -> list[tuple[int, int]]:
         """(in, out) of each layer's sliced weight."""
         widths = self.widths(index)
-        return list(zip([self.input_dim, *widths], [*widths, self.output_dim]))
+        return list(zip([self.input_dim, *widths], [*widths, self.output_dim], strict=True))
 
     def sliced(self, index: int | None = None) -> list[tuple[th.Tensor, th.Tensor]]:
         """(weight (out, in), bias (out,)) of each layer at a width: views of the full weights (``None``: the widest)."""
         index = self.num_widths - 1 if index is None else index
         return [
             (layer.weight[:width_out, :width_in], layer.bias[:width_out])
-            for layer, (width_in, width_out) in zip(self.layers, self._shapes(index))
+            for layer, (width_in, width_out) in zip(self.layers, self._shapes(index), strict=True)
         ]
 
     def forward(self, x: th.Tensor, index: int | None = None) -> th.Tensor:

@@ -60,7 +60,7 @@ def used_edges(gates: np.ndarray, edge_sources: list[int], edge_targets: list[in
     """
     used = np.zeros(len(edge_sources), dtype=bool)
     active = np.zeros(max(edge_targets) + 1, dtype=bool)
-    for edge, (source, target) in enumerate(zip(edge_sources, edge_targets)):
+    for edge, (source, target) in enumerate(zip(edge_sources, edge_targets, strict=True)):
         used[edge] = gates[edge] and (source == 0 or active[source - 1])
         active[target] |= used[edge]
     return used

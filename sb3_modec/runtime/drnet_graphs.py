@@ -99,7 +99,7 @@ def _sparse_nodes(
     outputs = []
     for j in range(num_nodes):
         node_input: Optional[str] = None
-        for e, (source, target) in enumerate(zip(edge_sources, edge_targets)):
+        for e, (source, target) in enumerate(zip(edge_sources, edge_targets, strict=True)):
             if target != j or not pattern[e]:
                 continue
             src = sources[source]

@@ -160,7 +160,7 @@ def check_observations(
     shape = policy.observation_space["observation"].shape  # type: ignore[index]
     return [
         {"observation": state.reshape(shape), "task": task, "budget": np.array([k, 0.0], np.float32)}
-        for state, task, k in zip(states, tasks, ks)
+        for state, task, k in zip(states, tasks, ks, strict=True)
     ]
 
 

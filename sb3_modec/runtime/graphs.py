@@ -323,7 +323,7 @@ def template_graph(
             builder.gemm(
                 x, builder.external(f"{slot}.w", f"mod{layer}.w", i), builder.external(f"{slot}.b", f"mod{layer}.b", i)
             )
-            for x, (slot, i) in zip(inputs, slots)
+            for x, (slot, i) in zip(inputs, slots, strict=True)
         ]
 
     # sources: one vector (1, W), a (S, W) matrix of routed inputs, or a list of S module outputs (1, W)

@@ -127,7 +127,7 @@ class ModularRuntime(MaskedActorRuntime):
             x[self.observation_dim : -2] = task[0]
             x[-2] = fraction[0, 0]
             last = len(self._selector_weights) - 1
-            for index, (weight, hidden) in enumerate(zip(self._selector_weights, self._selector_hidden)):
+            for index, (weight, hidden) in enumerate(zip(self._selector_weights, self._selector_hidden, strict=True)):
                 out = hidden[:-1]
                 np.dot(x, weight, out=out)
                 if index < last:

@@ -118,7 +118,7 @@ class DRNetNet(nn.Module):
         gates = self.check_configuration(configuration.cpu())
         used = th.zeros_like(gates)
         active = th.zeros(self.num_cells, self.num_nodes)
-        for edge, (source, target) in enumerate(zip(self.edge_sources, self.edge_targets)):
+        for edge, (source, target) in enumerate(zip(self.edge_sources, self.edge_targets, strict=True)):
             source_active = 1.0 if source == 0 else active[:, source - 1]
             used[:, edge] = gates[:, edge] * source_active
             active[:, target] = th.maximum(active[:, target], used[:, edge])

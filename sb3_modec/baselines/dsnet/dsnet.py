@@ -124,7 +124,7 @@ class DSNet(BudgetGatedSAC):
         keys = ["train/distill_smallest"] + ["train/distill_random"] * (len(widths) - 1)
         return [
             (key, self.distill_weight, self._distill_loss(obs, width, target_action, target_log_std))
-            for key, width in zip(keys, widths)
+            for key, width in zip(keys, widths, strict=True)
         ]
 
     def gate_targets(self, obs: PyTorchObs, k: th.Tensor) -> th.Tensor:

@@ -15,6 +15,7 @@ against MoDeC's 4 x 4 x 256 net's 1.09-1.10 M, the toy zoo entry's ``[200, 200, 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import pairwise
 from typing import Any
 
 from gymnasium import spaces
@@ -31,7 +32,7 @@ DEFAULT_BUDGET_FRACTIONS = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0)
 
 def _mlp_flops(sizes: Sequence[int]) -> int:
     """Multiply-adds of an MLP with these layer sizes (input, hidden..., output)."""
-    return sum(size_in * size_out for size_in, size_out in zip(sizes, sizes[1:]))
+    return sum(size_in * size_out for size_in, size_out in pairwise(sizes))
 
 
 def actor_family(
@@ -47,7 +48,7 @@ def actor_family(
     :param gate_flops: Multiply-adds of the high-level policy (counted in every pass)
     """
     fractions = [float(fraction) for fraction in budget_fractions]
-    increasing = all(b > a for a, b in zip(fractions, fractions[1:]))
+    increasing = all(b > a for a, b in pairwise(fractions))
     if len(fractions) < 2 or fractions[-1] != 1.0 or fractions[0] <= 0 or not increasing:
         raise ValueError(
             f"budget_fractions must increase strictly within (0, 1], end with 1.0 and have >= 2 entries, got {fractions}"

@@ -91,7 +91,7 @@ class RLAA(BudgetGatedSAC):
         count = self.policy.num_configurations - 1
         if count == 0:
             return []
-        actions, log_probs = zip(*(self.actor.action_log_prob(obs, index) for index in range(count)))
+        actions, log_probs = zip(*(self.actor.action_log_prob(obs, index) for index in range(count)), strict=True)
         q_values = self._min_q(obs, list(actions))  # (B, count)
         losses = []
         for index in range(count):
