@@ -23,6 +23,7 @@ from typing import Union
 
 import numpy as np
 import torch as th
+from rl_zoo3.utils import StoreDict
 
 from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.devices import Device, load_device
@@ -171,6 +172,7 @@ def evaluate(args: argparse.Namespace) -> None:
         online_adapter=args.online_adapter,
         moving_budgets=[spec.strip() for spec in (args.moving_budgets or "").split(";") if spec.strip()],
         reference=args.reference,
+        env_kwargs=args.env_kwargs,
     )
     paths = write_report(results, args.output, command=args.command_line)
     print(markdown_table(results))
@@ -317,6 +319,14 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
         "of zips (one per target_budget)",
     )
     evaluate_parser.add_argument("--devices", default=DEFAULT_DEVICES, help="comma-separated (default: %(default)s)")
+    evaluate_parser.add_argument(
+        "--env-kwargs",
+        nargs="+",
+        action=StoreDict,
+        default={},
+        help="kwargs of the evaluation env, as rl-zoo takes them (key:value), e.g. goal_set:\"'held_out'\" for the "
+        "Meta-World goals held out from training",
+    )
     evaluate_parser.add_argument(
         "--budgets",
         help="ms for every device (8,10,12) or per device (orin=8,10;nano=40,46); "

@@ -11,9 +11,10 @@ import yaml
 pytest.importorskip("ray")
 
 import sb3_modec.compare.aggregate as aggregate_module
+import sb3_modec.compare.runner as runner_module
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, reference_wins, uncontested_rows
-from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, run_fields, trial_specs
+from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, TrialOutcome, run_fields, trial_specs
 from sb3_modec.devices import load_device
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
@@ -111,16 +112,16 @@ def test_a_finished_trial_of_another_run_is_not_skipped_but_refused(tmp_path):
     assert spec.name in train_comparison(path, output, verbose=0, train=False)[2].finished
 
 
-def synthetic_results(seed: int, d2nn_cells: dict[float, tuple]) -> ConstrainedResults:
+def synthetic_results(seed: int, d2nn_cells: dict[float, tuple], device: str = "orin") -> ConstrainedResults:
     """One seed's results on one device: MoDeC succeeds 50% everywhere, D2NN as given per budget."""
     cells = []
     for budget, d2nn in d2nn_cells.items():
         modec = EpisodeStats(np.array([True, False]), np.array([1.0, 0.0]))
-        cells.append(CellResult("orin", budget, "MoDeC", modec, steps=10))
+        cells.append(CellResult(device, budget, "MoDeC", modec, steps=10))
         stats = None if d2nn[0] is None else EpisodeStats(np.arange(2) < d2nn[0], np.zeros(2))
-        cells.append(CellResult("orin", budget, "D2NN", stats, steps=10, model=d2nn[1], note=d2nn[2]))
+        cells.append(CellResult(device, budget, "D2NN", stats, steps=10, model=d2nn[1], note=d2nn[2]))
     budgets = list(d2nn_cells)
-    return ConstrainedResults(["MoDeC", "D2NN"], {"orin": "orin"}, {"orin": budgets}, {"orin": True}, cells)
+    return ConstrainedResults(["MoDeC", "D2NN"], {device: device}, {device: budgets}, {device: True}, cells)
 
 
 def test_cells_a_seed_could_not_run_are_reported_not_filled_in(tmp_path):
@@ -182,6 +183,10 @@ DSNET = str(ZOO_CONFIGS / "dsnet.yml")
         ),
         ({"budget_range": "widest"}, r"budget_range must be one of \['reference', 'all'\], got 'widest'"),
         ({"budget_range": "all", "budgets": [1.0, 2.0]}, "budget_range applies to derived budgets only"),
+        ({"eval_splits": ["seen", "unseen"]}, "eval_splits must be a non-empty mapping of split name -> env kwargs"),
+        ({"eval_splits": {"unseen": 3}}, "eval_splits: split 'unseen' must be a mapping of gym.make kwargs"),
+        ({"eval_splits": {"unseen": {"goal_set": "held_out"}}}, "split 'unseen': sb3_modec/ToyReach-v0 does not build"),
+        ({"env_kwargs": [1]}, "env_kwargs must be a mapping"),
     ],
 )
 def test_malformed_experiment_fails_before_any_trial(tmp_path, changes, message):
@@ -220,3 +225,48 @@ def test_budget_range_chooses_whose_calibration_derives_the_budgets(tmp_path, mo
     monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
     evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
     assert calls == [(["MoDeC", "random modules", "D2NN"], expected)]
+
+
+def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budgets(tmp_path, monkeypatch):
+    """Each split's evaluation gets env_kwargs merged with the split's; budgets derived in the first split are given
+    to the second (checked for feasibility only where derived); the report and the JSON have a table per split."""
+    splits = {"seen": {}, "unseen": {"goal_radius": 0.05}}
+    path = write_experiment(tmp_path, seeds=[0, 1], env_kwargs={"num_tasks": 4}, eval_splits=splits)
+    experiment = load_experiment(path)
+    assert experiment.eval_splits == splits
+    calls = []
+
+    def fake_evaluate(methods, devices, env_id, **kwargs):
+        calls.append((kwargs["env_kwargs"], kwargs["budgets"], kwargs["check_feasible"]))
+        successes = 2 if kwargs["env_kwargs"].get("goal_radius") is None else 1  # the second split: lower success
+        return synthetic_results(0, {1.5: (successes, None, None)}, device=load_device("orin").label)
+
+    methods = [SimpleNamespace(name=name) for name in ("MoDeC", "D2NN")]
+    monkeypatch.setattr(aggregate_module, "load_models", lambda experiment, finished, seed, output: methods)
+    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    monkeypatch.setattr(runner_module, "train_comparison", lambda *args: (experiment, tmp_path / "out", TrialOutcome()))
+    (tmp_path / "out").mkdir()
+    run = run_comparison(path, tmp_path / "out", verbose=0, command="compare tiny.yml")
+    derived = {"orin": [1.5]}
+    assert calls == [
+        ({"num_tasks": 4}, None, True),  # seen, seed 0: derives the budgets
+        ({"num_tasks": 4}, derived, False),  # seen, seed 1
+        ({"num_tasks": 4, "goal_radius": 0.05}, derived, False),  # unseen, both seeds on the seen split's budgets
+        ({"num_tasks": 4, "goal_radius": 0.05}, derived, False),
+    ]
+    results = json.loads(run.results.read_text())
+    assert "aggregated" not in results and set(results["splits"]) == {"seen", "unseen"}
+    assert results["splits"]["unseen"]["env_kwargs"] == {"num_tasks": 4, "goal_radius": 0.05}
+    d2nn = {split: next(c for c in results["splits"][split]["aggregated"] if c["method"] == "D2NN") for split in splits}
+    assert d2nn["seen"]["success_rates"] == [1.0, 1.0] and d2nn["unseen"]["success_rates"] == [0.5, 0.5]
+    report = run.report.read_text()
+    assert "## Table: seen (env kwargs {'num_tasks': 4})" in report and "## Table: unseen" in report
+    assert "once per split (seen, unseen)" in report
+    assert (tmp_path / "out" / "success_vs_budget_orin__simulated__unseen.png").exists()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments").glob("*.yml")), ids=lambda path: path.name)
+def test_the_shipped_experiment_files_parse(path):
+    """Every experiment file of the repository passes the checks a run makes before its first trial."""
+    experiment = load_experiment(path)
+    assert experiment.name == path.stem and experiment.methods and experiment.seeds

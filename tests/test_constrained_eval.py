@@ -283,6 +283,8 @@ def test_cli_evaluate_and_calibrate(model, tmp_path, capsys):
             "--online-adapter",
             "--moving-budgets",
             "walk:2.4-3",
+            "--env-kwargs",
+            "goal_radius:0.2",
             "--output",
             str(output),
             "--no-progress",
@@ -293,6 +295,7 @@ def test_cli_evaluate_and_calibrate(model, tmp_path, capsys):
     assert "| walk 2.4-3 ms |" in printed
     data = json.loads((output / "results.json").read_text())
     assert data["settings"]["online_adapter"] == {} and data["settings"]["num_states"] == 4
+    assert data["settings"]["env_kwargs"] == {"goal_radius": 0.2}
     assert {c["online_adapter"] for c in data["cells"] if c["method"] == "tiny" and c["episodes"]} == {True}
     assert {p.name for p in output.iterdir()} >= {"report.md", "results.json", "results.csv", "success_vs_budget.png"}
     samples = tmp_path / "samples.json"

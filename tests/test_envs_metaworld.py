@@ -145,6 +145,25 @@ def test_invalid_arguments():
         MetaWorldMultiTaskEnv(["reach-v3"], task_sampling="cyclic")
     with pytest.raises(ValueError, match="MT10"):
         MetaWorldMultiTaskEnv("MT50")
+    with pytest.raises(ValueError, match=r"goal_set must be one of \['train', 'held_out'\], got 'test'"):
+        MetaWorldMultiTaskEnv(["reach-v3"], goal_set="test")
+
+
+def test_held_out_goals_are_observed_and_none_is_a_training_goal():
+    """goal_set="held_out": Meta-World's 50 test goals of the task (ML1's), with the goal in the observation as in
+    training, none of them a training goal; a seeded reset still reproduces its episode."""
+    train = MetaWorldMultiTaskEnv(["reach-v3"])
+    held_out = MetaWorldMultiTaskEnv(["reach-v3"], goal_set="held_out")
+    assert held_out.goal_set == "held_out" and held_out.num_goals == 50
+    goals = {}
+    for name, env in (("train", train), ("held_out", held_out)):
+        goals[name] = np.array([env.reset(seed=0, options={"goal_id": j})[0][-3:] for j in range(50)])
+    assert np.all(np.abs(goals["held_out"]).sum(axis=1) > 0), "the held-out goal must be observed"
+    distances = np.linalg.norm(goals["held_out"][:, None] - goals["train"][None], axis=-1)
+    assert distances.min() > 1e-5, "a held-out goal is a training goal"  # two random draws: distinct, maybe close
+    first, _ = held_out.reset(seed=3)
+    again, _ = held_out.reset(seed=3)
+    np.testing.assert_array_equal(first, again)
 
 
 def test_full_modec_chain(mt3):

@@ -7,7 +7,8 @@ device times real passes, and passes timed side by side on shared cores would me
 
 Derived budgets come from the first seed's calibration of the experiment's reference method (``budget_range:
 all``: of every adaptive method, spanning their union, as ``evaluate --reference all`` does), and are then given to
-every other seed, so that all seeds' cells line up.
+every other seed, so that all seeds' cells line up. An experiment with ``eval_splits`` (e.g. seen and unseen goals)
+evaluates every seed once per split, with the budgets of the first split, so that the splits' cells line up too.
 
 Aggregation: per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval
 of that mean (Student t over the seeds' success rates), FLOPs and violation rate are means over seeds. A cell that
@@ -150,7 +151,12 @@ def load_models(experiment: Experiment, finished: dict[str, TrialSpec], seed: in
 
 
 def evaluate_seeds(
-    experiment: Experiment, finished: dict[str, TrialSpec], output: Path, progress_bar: bool = True
+    experiment: Experiment,
+    finished: dict[str, TrialSpec],
+    output: Path,
+    progress_bar: bool = True,
+    env_kwargs: Optional[dict[str, Any]] = None,
+    budgets: Optional[dict[str, list[float]]] = None,
 ) -> dict[int, Any]:
     """
     Evaluate every seed's models (see the module docstring); seeds whose reference model failed are left out.
@@ -159,13 +165,15 @@ def evaluate_seeds(
     :param finished: The finished trials, by name
     :param output: The comparison's output folder (the per-condition methods' model directories go there)
     :param progress_bar: Show the evaluation's progress bars
+    :param env_kwargs: Kwargs of the evaluation env (default: the experiment's ``env_kwargs``; one split's with
+        ``eval_splits``)
+    :param budgets: Budgets (ms) by device name, derived for an earlier split (:func:`budgets_by_device`); default:
+        the experiment's, or derived from the first seed's calibration
     :return: Seed -> :class:`~sb3_modec.evaluation.results.ConstrainedResults`
     """
-    from sb3_modec.devices import load_device
-
     results: dict[int, ConstrainedResults] = {}
-    budgets: Any = experiment.budgets
-    names = {load_device(spec).label: load_device(spec).name for spec in experiment.devices}
+    derive = budgets is None and experiment.budgets is None
+    chosen: Any = experiment.budgets if budgets is None else budgets
     for seed in experiment.seeds:
         methods = load_models(experiment, finished, seed, output)
         reference = [method for method in methods if method.name == experiment.reference]
@@ -176,18 +184,27 @@ def evaluate_seeds(
             ordered,
             experiment.devices,
             experiment.env,
-            budgets=budgets,
+            budgets=chosen,
             n_episodes=experiment.episodes,
             num_budgets=experiment.num_budgets,
             seed=experiment.eval_seed,
             progress_bar=progress_bar,
-            env_kwargs=experiment.env_kwargs,
+            env_kwargs=experiment.env_kwargs if env_kwargs is None else env_kwargs,
             reference=ALL_METHODS if experiment.budget_range == "all" else None,
-            check_feasible=experiment.budgets is not None or not results,  # derived: another seed's K = 1 may not fit
+            # derived budgets: only the calibration they come from is sure to fit K = 1 at the lowest
+            check_feasible=experiment.budgets is not None or (derive and not results),
         )
-        if budgets is None:  # derived from the first seed's reference calibration, then fixed for the others
-            budgets = {names[label]: values for label, values in results[seed].budgets.items()}
+        if chosen is None:  # derived from the first seed's reference calibration, then fixed for the others
+            chosen = budgets_by_device(experiment, results[seed])
     return results
+
+
+def budgets_by_device(experiment: Experiment, results: ConstrainedResults) -> dict[str, list[float]]:
+    """An evaluation's budgets (ms) by device name, as an experiment's ``budgets`` gives them."""
+    from sb3_modec.devices import load_device
+
+    names = {load_device(spec).label: load_device(spec).name for spec in experiment.devices}
+    return {names[label]: values for label, values in results.budgets.items()}
 
 
 def aggregate(experiment: Experiment, per_seed: dict[int, ConstrainedResults]) -> list[AggregateCell]:
@@ -317,8 +334,8 @@ def uncontested_rows(experiment: Experiment, cells: list[AggregateCell]) -> int:
     )
 
 
-def plot_success(experiment: Experiment, cells: list[AggregateCell], folder: Path) -> list[Path]:
-    """One success-vs-budget PNG per device, a line per method with its 95% CI over seeds."""
+def plot_success(experiment: Experiment, cells: list[AggregateCell], folder: Path, split: Optional[str] = None) -> list[Path]:
+    """One success-vs-budget PNG per device (and evaluation split), a line per method with its 95% CI over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -338,10 +355,12 @@ def plot_success(experiment: Experiment, cells: list[AggregateCell], folder: Pat
                     capsize=3,
                     label=method,
                 )
-        axis.set(xlabel="time budget (ms)", ylabel="success rate (%)", title=device, ylim=(-5, 105))
+        title = device if split is None else f"{device}, {split}"
+        axis.set(xlabel="time budget (ms)", ylabel="success rate (%)", title=title, ylim=(-5, 105))
         axis.legend(fontsize=7)
         figure.tight_layout()
-        path = folder / f"success_vs_budget_{''.join(ch if ch.isalnum() else '_' for ch in device)}.png"
+        name = device if split is None else f"{device}_{split}"
+        path = folder / f"success_vs_budget_{''.join(ch if ch.isalnum() else '_' for ch in name)}.png"
         figure.savefig(path, dpi=120)
         plt.close(figure)
         paths.append(path)

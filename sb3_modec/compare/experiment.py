@@ -12,6 +12,10 @@ An experiment is one YAML mapping (see ``experiments/`` at the top of the reposi
     episodes: 30                      # evaluation episodes per cell
     eval_seed: 0                      # seed of the evaluation's first reset: the same start states for every model
     reference: MoDeC                  # the method the tables compare against (default: the first one)
+    env_kwargs: {}                    # kwargs of the evaluation env (gym.make)
+    eval_splits:                      # optional: evaluate every model once per split (kwargs on top of env_kwargs)
+      seen: {}                        #   e.g. Meta-World: the goals of training
+      unseen: {goal_set: held_out}    #   and the goals held out from them (the paper's seen / unseen, Table 3)
     methods:
       MoDeC:       {algo: modec, config: ../zoo_configs/modec.yml, selector: ms}
       MoDeC-I:     {algo: modec, config: ../zoo_configs/modec.yml, selector: ims}
@@ -66,6 +70,7 @@ EXPERIMENT_KEYS = {
     "methods",
     "env_kwargs",
     "report_latency",
+    "eval_splits",
 }
 METHOD_KEYS = {"algo", "config", "hyperparams", "selector", "targets"}
 #: Values of ``budget_range``: derived budgets over the reference method's calibrated range, or over the range of
@@ -154,6 +159,7 @@ class Experiment:
     budget_range: str = "reference"
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     report_latency: bool = False
+    eval_splits: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def trainings(self) -> dict[str, Training]:
@@ -224,6 +230,37 @@ def _budget_list(path: Path, value: Any, what: str) -> list[float]:
             _fail(path, f"budget {budget!r} for {what} must be a number of ms in (0, {MAX_TIME_BUDGET_MS}]")
         budgets.append(float(budget))
     return budgets
+
+
+def _env_kwargs(path: Path, value: Any, what: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        _fail(path, f"{what} must be a mapping of gym.make kwargs, got {value!r}")
+    return {str(key): item for key, item in value.items()}
+
+
+def _eval_splits(path: Path, value: Any, env: str, env_kwargs: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """
+    Check ``eval_splits``: split name -> env kwargs on top of ``env_kwargs``. Each split's env is built once here,
+    so that a kwarg the env does not take fails before any training.
+    """
+    import gymnasium as gym
+
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not value:
+        _fail(path, f"eval_splits must be a non-empty mapping of split name -> env kwargs, got {value!r}")
+    splits = {}
+    for name, kwargs in value.items():
+        if not isinstance(name, str) or not name.strip():
+            _fail(path, f"eval_splits: split names must be non-empty strings, got {name!r}")
+        splits[name] = _env_kwargs(path, kwargs, f"eval_splits: split {name!r}")
+        try:
+            gym.make(env, **{**env_kwargs, **splits[name]}).close()
+        except (TypeError, ValueError) as error:
+            _fail(path, f"eval_splits: split {name!r}: {env} does not build with {splits[name]}: {error}")
+    return splits
 
 
 def _method(path: Path, name: str, value: Any, known_algorithms: list[str], env: str) -> MethodSpec:
@@ -340,6 +377,8 @@ def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]
     budgets = _budgets(path, data.get("budgets"), device_names)
     if "budget_range" in data and budgets is not None:
         _fail(path, "budget_range applies to derived budgets only: remove it or set budgets: derived")
+    env_kwargs = _env_kwargs(path, data.get("env_kwargs"), "env_kwargs")
+    eval_splits = _eval_splits(path, data.get("eval_splits"), str(data["env"]), env_kwargs)
     return Experiment(
         name=path.stem,
         env=str(data["env"]),
@@ -353,6 +392,7 @@ def load_experiment(path: Union[str, Path], known_algorithms: Optional[list[str]
         eval_seed=int(data.get("eval_seed", 0)),
         reference=reference,
         budget_range=budget_range,
-        env_kwargs=dict(data.get("env_kwargs") or {}),
+        env_kwargs=env_kwargs,
         report_latency=bool(data.get("report_latency", False)),
+        eval_splits=eval_splits,
     )

@@ -2,7 +2,8 @@
 
 Writes to the output folder: ``report.md`` (the command, the trials, the wall-clock times, the table over seeds,
 in which rows the reference method beats every other method), ``results.json`` (every per-seed number, the
-aggregated cells and the trials), one ``success_vs_budget_<device>.png`` per device, ``trials/`` and
+aggregated cells and the trials; per split with ``eval_splits``), one ``success_vs_budget_<device>.png`` per device
+(and split), ``trials/`` and
 ``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads), and ``models/`` (per seed,
 a directory of links to a per-condition method's per-target models, as ``evaluate --model NAME=DIR`` takes them).
 """
@@ -15,11 +16,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
 from sb3_modec.compare.aggregate import (
     aggregate,
     aggregate_table,
+    budgets_by_device,
     evaluate_seeds,
     plot_success,
     reference_wins,
@@ -102,44 +104,83 @@ def run_comparison(
     command = shlex.join(sys.argv) if command is None else command
     experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose, train)
     start = time.perf_counter()
-    per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar=verbose > 0)
+    evaluations = evaluate_splits(experiment, outcome, folder, verbose > 0)
     evaluation_s = time.perf_counter() - start
-    cells = aggregate(experiment, per_seed)
-    plots = plot_success(experiment, cells, folder) if cells else []
+    results: dict[str, Any] = {
+        "experiment": str(experiment_path),
+        "command": command,
+        "trials": {name: spec.folder for name, spec in outcome.finished.items()},
+        "failed_trials": outcome.failed,
+        "trained_now": outcome.trained,
+        "untrained_trials": outcome.untrained,
+        "training_wall_s": outcome.wall_s,
+        "evaluation_wall_s": evaluation_s,
+    }
+    for evaluation in evaluations:
+        numbers = {
+            "aggregated": [cell.to_dict() for cell in evaluation.cells],
+            "per_seed": {str(seed): seed_results.to_dict() for seed, seed_results in evaluation.per_seed.items()},
+        }
+        if evaluation.split is None:
+            results.update(numbers)
+        else:
+            results.setdefault("splits", {})[evaluation.split] = {"env_kwargs": evaluation.env_kwargs, **numbers}
     results_path = folder / "results.json"
     with open(results_path, "w") as file:
-        json.dump(
-            {
-                "experiment": str(experiment_path),
-                "command": command,
-                "trials": {name: spec.folder for name, spec in outcome.finished.items()},
-                "failed_trials": outcome.failed,
-                "trained_now": outcome.trained,
-                "untrained_trials": outcome.untrained,
-                "training_wall_s": outcome.wall_s,
-                "evaluation_wall_s": evaluation_s,
-                "aggregated": [cell.to_dict() for cell in cells],
-                "per_seed": {str(seed): results.to_dict() for seed, results in per_seed.items()},
-            },
-            file,
-            indent=2,
-        )
+        json.dump(results, file, indent=2, default=str)
     report_path = folder / "report.md"
-    report_path.write_text(_report(experiment, experiment_path, outcome, cells, evaluation_s, plots, per_seed, command))
+    report_path.write_text(_report(experiment, experiment_path, outcome, evaluations, evaluation_s, command))
     return ComparisonRun(experiment, outcome, report_path, results_path, evaluation_s)
+
+
+@dataclass(frozen=True)
+class SplitEvaluation:
+    """
+    The evaluation of every seed in one split (``split`` ``None``: the experiment has no ``eval_splits``).
+
+    :param split: The split's name
+    :param env_kwargs: The evaluation env's kwargs in it
+    :param per_seed: Seed -> its results
+    :param cells: The cells over seeds
+    :param plots: The success-vs-budget plots
+    """
+
+    split: Optional[str]
+    env_kwargs: dict[str, Any]
+    per_seed: dict[int, Any]
+    cells: list
+    plots: list[Path]
+
+
+def evaluate_splits(experiment: Experiment, outcome: TrialOutcome, folder: Path, progress_bar: bool) -> list[SplitEvaluation]:
+    """
+    Evaluate and aggregate every seed once per evaluation split (once without ``eval_splits``). Derived budgets come
+    from the first split and are given to the others, so that a row is the same budget in every split's table.
+    """
+    splits: dict[Optional[str], dict[str, Any]] = dict(experiment.eval_splits) or {None: {}}
+    budgets = None
+    evaluations = []
+    for split, split_kwargs in splits.items():
+        env_kwargs = {**experiment.env_kwargs, **split_kwargs}
+        per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar, env_kwargs, budgets)
+        if budgets is None and experiment.budgets is None and per_seed:
+            budgets = budgets_by_device(experiment, next(iter(per_seed.values())))
+        cells = aggregate(experiment, per_seed)
+        plots = plot_success(experiment, cells, folder, split) if cells else []
+        evaluations.append(SplitEvaluation(split, env_kwargs, per_seed, cells, plots))
+    return evaluations
 
 
 def _report(
     experiment: Experiment,
     experiment_path: Union[str, Path],
     outcome: TrialOutcome,
-    cells: list,
+    evaluations: list[SplitEvaluation],
     evaluation_s: float,
-    plots: list[Path],
-    per_seed: dict,
     command: str,
 ) -> str:
     """The Markdown report of a comparison."""
+    evaluated = sorted({seed for evaluation in evaluations for seed in evaluation.per_seed})
     lines = [
         f"# Comparison `{experiment.name}` on {experiment.env}",
         "",
@@ -149,7 +190,8 @@ def _report(
         f"{outcome.wall_s:.0f} s wall clock), {len(outcome.failed)} failed; {experiment.n_timesteps} env steps each, "
         f"seeds {experiment.seeds}.",
         f"- Evaluation: {experiment.episodes} episodes per cell and seed, start states from seed {experiment.eval_seed}, "
-        f"seeds evaluated {sorted(per_seed)}, {evaluation_s:.0f} s wall clock.",
+        f"seeds evaluated {evaluated}, {evaluation_s:.0f} s wall clock"
+        + ("." if not experiment.eval_splits else f", once per split ({', '.join(experiment.eval_splits)})."),
         "- Budgets: "
         + (
             "given in the experiment file."
@@ -172,17 +214,24 @@ def _report(
     if outcome.untrained:
         lines += ["", "## Trials not trained yet (evaluated without them: `--evaluate-only`)", ""]
         lines += [f"- `{name}`" for name in outcome.untrained]
-    if cells:
-        won, counted, lost = reference_wins(experiment, cells)
-        strictly, _, _ = reference_wins(experiment, cells, strict=True)
-        lines += ["", "## Table", "", aggregate_table(experiment, cells), ""]
-        lines.append(
-            f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
-            f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it "
-            f"({uncontested_rows(experiment, cells)} rows no other method runs)."
-            + ("" if not lost else " Rows where it does not: " + ", ".join(f"{d} at {b:.4g} ms" for d, b in lost) + ".")
-        )
-        lines += [""] + [f"![{path.stem}]({path.name})" for path in plots]
-    else:
-        lines += ["", "No seed has a model of the reference method: nothing was evaluated."]
+    for evaluation in evaluations:
+        lines += _table_section(experiment, evaluation)
     return "\n".join(lines) + "\n"
+
+
+def _table_section(experiment: Experiment, evaluation: SplitEvaluation) -> list[str]:
+    """One split's table, the rows the reference wins, its plots."""
+    cells = evaluation.cells
+    title = "## Table" if evaluation.split is None else f"## Table: {evaluation.split} (env kwargs {evaluation.env_kwargs})"
+    if not cells:
+        return ["", title, "", "No seed has a model of the reference method: nothing was evaluated."]
+    won, counted, lost = reference_wins(experiment, cells)
+    strictly, _, _ = reference_wins(experiment, cells, strict=True)
+    lines = ["", title, "", aggregate_table(experiment, cells), ""]
+    lines.append(
+        f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
+        f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it "
+        f"({uncontested_rows(experiment, cells)} rows no other method runs)."
+        + ("" if not lost else " Rows where it does not: " + ", ".join(f"{d} at {b:.4g} ms" for d, b in lost) + ".")
+    )
+    return [*lines, "", *(f"![{path.stem}]({path.name})" for path in evaluation.plots)]

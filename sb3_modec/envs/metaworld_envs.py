@@ -19,6 +19,7 @@ generates 50 goals per task). Needs the ``[metaworld]`` extra (``pip install -e 
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Sequence
 from typing import Any
 
@@ -50,6 +51,9 @@ OBSERVATION_DIM = 39
 #: Bound of every observation entry (see :class:`MetaWorldMultiTaskEnv`)
 OBSERVATION_BOUND = 10.0
 
+#: Values of ``goal_set``: the goal configurations a policy trains on, or goals held out from them
+GOAL_SETS = ("train", "held_out")
+
 
 def _import_metaworld() -> Any:
     try:
@@ -75,6 +79,15 @@ class MetaWorldMultiTaskEnv(MultiTaskEnv):
     give the same episodes, and ``reset(seed=i)`` over episodes visits every task. The goal configurations
     themselves are fixed by ``benchmark_seed`` (Meta-World's benchmark seed), so training and evaluation envs share
     them.
+
+    Seen and unseen goals (the paper's seen / unseen configurations): ``goal_set="train"`` (default) gives the
+    benchmark's training goals (``metaworld.MT10`` / ``MT1``: what a policy trains on), ``goal_set="held_out"`` the
+    50 goal configurations Meta-World holds out of each task for testing, those of ``metaworld.ML1(task,
+    benchmark_seed)``'s test set. ML1 generates them separately from its training goals, which are MT1's (the same
+    seed gives the same 50), so none of them is a training goal of MT1 or MT3. For MT10, whose goals
+    ``metaworld.MT10`` draws on its own, they are goals of the same distributions that MT10 did not draw. ML1 hides
+    the goal from the observation (its tasks are ``partially_observable``); here the goal stays observed, as in
+    training, so that only the goal positions differ between the two sets.
 
     Observation: Meta-World's 39 floats as float32 in ``Box(-10, 10)``. Meta-World's own space is not reused: it
     has ``low == high == 0`` on the goal part although the goal is observed, and infinite object bounds (which
@@ -105,6 +118,7 @@ class MetaWorldMultiTaskEnv(MultiTaskEnv):
     :param max_episode_steps: Episode length (``None``: 500, Meta-World's ``max_path_length``)
     :param task_sampling: ``"round_robin"`` (default) or ``"random"`` task order over episodes
     :param benchmark_seed: Seed Meta-World uses to generate the 50 goal configurations of each task
+    :param goal_set: ``"train"`` (the goals of training) or ``"held_out"`` (goals held out from them, see above)
     :param reward_function_version: Meta-World reward version, ``"v2"`` (default, as ``gym.make`` uses) or ``"v1"``
     :param render_mode: Forwarded to the Meta-World envs (``None``, ``"human"``, ``"rgb_array"``, ``"depth_array"``)
     """
@@ -119,8 +133,11 @@ class MetaWorldMultiTaskEnv(MultiTaskEnv):
         benchmark_seed: int = 0,
         reward_function_version: str = "v2",
         render_mode: str | None = None,
+        goal_set: str = "train",
     ) -> None:
         metaworld = _import_metaworld()
+        if goal_set not in GOAL_SETS:
+            raise ValueError(f"goal_set must be one of {list(GOAL_SETS)}, got {goal_set!r}")
         if max_episode_steps is not None and int(max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         if reward_function_version not in ("v1", "v2"):
@@ -142,11 +159,15 @@ class MetaWorldMultiTaskEnv(MultiTaskEnv):
             benchmarks = {name: metaworld.MT1(name, seed=benchmark_seed) for name in names}
         self.goal_id: int = 0
         self.benchmark_seed = benchmark_seed
+        self.goal_set = goal_set
         self._goals: list[list[Any]] = []
         for name in names:
             env_cls = benchmarks[name].train_classes[name]
             self.task_envs.append(env_cls(reward_function_version=reward_function_version, render_mode=render_mode))
-            self._goals.append([task for task in benchmarks[name].train_tasks if task.env_name == name])
+            if goal_set == "train":
+                self._goals.append([task for task in benchmarks[name].train_tasks if task.env_name == name])
+            else:
+                self._goals.append(_observed_goals(metaworld.ML1(name, seed=benchmark_seed).test_tasks, metaworld.Task))
         self.path_limit = min(int(env.max_path_length) for env in self.task_envs)
         self.max_episode_steps = self.path_limit if max_episode_steps is None else min(int(max_episode_steps), self.path_limit)
 
@@ -193,6 +214,15 @@ class MetaWorldMultiTaskEnv(MultiTaskEnv):
         terminated = bool(terminated)
         self.end_step(terminated, truncated)
         return self._observation(observation), float(reward), terminated, truncated, self._info(dict(info))
+
+
+def _observed_goals(tasks: Sequence[Any], task_class: Any) -> list[Any]:
+    """Meta-World tasks (goal configurations) with their goal observed (``partially_observable`` off)."""
+    goals = []
+    for task in tasks:
+        data = pickle.loads(task.data)  # Meta-World's own serialisation of its tasks
+        goals.append(task_class(env_name=task.env_name, data=pickle.dumps({**data, "partially_observable": False})))
+    return goals
 
 
 class MetaWorldMT1Env(MetaWorldMultiTaskEnv):

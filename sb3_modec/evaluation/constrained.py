@@ -417,6 +417,7 @@ def evaluate_constrained(
         ],
         settings=dict(
             env_id=env_id,
+            env_kwargs=dict(env_kwargs or {}),
             episodes=n_episodes,
             on_infeasible=on_infeasible,
             num_states=num_states,
