@@ -302,3 +302,31 @@ def test_host_onnx_device_times_the_runtime_pass(model):
     assert runtime is policy_runtime(model.policy)  # exported once per policy
     calibration = calibrate_method(Method("MoDeC", model.policy, "ms"), device, make_modec_env(ENV_ID), samples_per_k=1)
     assert calibration.device == "host-onnx" and len(calibration.samples) >= 16
+
+
+def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_path):
+    """Routing probabilities below float32's range (a logit gap of 200 toward source 0 of every target): a mask of the
+    unlikely sources renormalises over them, in the generic graph as in the specialised session and in torch."""
+    import torch as th
+
+    model = tiny_model()
+    net = model.policy.actor.base_net
+    with th.no_grad():
+        for head in net.routing_heads:
+            head.bias.copy_(200.0 * (th.arange(head.bias.numel()) % net.num_modules == 0).float())
+    export_runtime(model.policy, tmp_path / "export", num_states=2, max_masks=1, check=0)
+    observation = env_observations(1)[0]
+    mask = np.isin(np.arange(16), [1, 6, 11, 14])
+    obs_tensor = {key: th.as_tensor(value).unsqueeze(0) for key, value in observation.items()}
+    with th.no_grad():
+        expected = model.policy.actor(obs_tensor, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
+    assert np.isfinite(expected).all()
+    with pytest.warns(UserWarning, match="no specialised session"):
+        generic = ModularRuntime(tmp_path / "export", masks=[]).run_actor(
+            observation["observation"], observation["task"], mask
+        )
+    specialised = ModularRuntime(tmp_path / "export", masks=[mask]).run_actor(
+        observation["observation"], observation["task"], mask
+    )
+    for action in (generic, specialised):
+        np.testing.assert_allclose(action, expected, atol=1e-5)

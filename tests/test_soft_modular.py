@@ -21,6 +21,12 @@ def make_inputs(batch: int = BATCH) -> tuple[th.Tensor, th.Tensor]:
     return obs, task
 
 
+def renormalised_mix(probs: th.Tensor, sources: th.Tensor, active: th.Tensor) -> th.Tensor:
+    """The mixing as its definition reads: routing probabilities renormalised over the active sources, p a / sum(p a)."""
+    weights = probs * active.unsqueeze(-2)
+    return th.bmm(weights / weights.sum(-1, keepdim=True), sources)
+
+
 def mask_with(net: SoftModularNet, modules: list[int]) -> th.Tensor:
     mask = th.zeros(net.total_modules, dtype=th.float64)
     mask[modules] = 1.0
@@ -84,16 +90,16 @@ def test_a_mask_with_a_gradient_gets_the_dense_pass_gradient():
     mask = hard.clone().requires_grad_(True)
     net(obs, task, mask).square().sum().backward()
     reference_mask = hard.clone().requires_grad_(True)
-    stream, probs, final_weights = net.routing(obs, task)
+    stream, probs, final_weights, _, _ = net.routing(obs, task)
     layer_mask = reference_mask.view(4, net.num_layers, net.num_modules)
     sources, active = stream.unsqueeze(1).expand(-1, net.num_modules, -1), th.ones(4, net.num_modules, dtype=th.float64)
     for layer in range(net.num_layers):  # every module on every row, the mask only in the routing
-        inputs = sources if layer == 0 else th.relu(SoftModularNet._mix(probs[layer - 1], sources, active))
+        inputs = sources if layer == 0 else th.relu(renormalised_mix(probs[layer - 1], sources, active))
         active = layer_mask[:, layer]
         bypass = (active.sum(-1) == 0).view(-1, 1)
         sources = th.where(bypass.unsqueeze(-1), inputs, net._run_modules(layer, None, inputs))
         active = th.where(bypass, th.ones_like(active), active)
-    th.relu(SoftModularNet._mix(final_weights.unsqueeze(1), sources, active).squeeze(1)).square().sum().backward()
+    th.relu(renormalised_mix(final_weights.unsqueeze(1), sources, active).squeeze(1)).square().sum().backward()
     assert th.allclose(mask.grad, reference_mask.grad, atol=1e-10)
     assert bool((mask.grad[hard == 0] != 0).any())
 
@@ -135,22 +141,58 @@ def test_inactive_modules_get_exactly_zero_gradient():
 def test_routing_rows_sum_to_one_over_active_sources():
     net = make_net(module_width=16)
     obs, task = make_inputs()
-    _, probs, final_weights = net.routing(obs, task)
+    _, probs, final_weights, logits, _ = net.routing(obs, task)
     assert len(probs) == net.num_layers - 1
     for prob in probs:
         assert th.allclose(prob.sum(-1), th.ones(BATCH, net.num_modules, dtype=th.float64))
     assert th.allclose(final_weights.sum(-1), th.ones(BATCH, dtype=th.float64))
     source_active = th.tensor([1.0, 0.0, 1.0, 0.0], dtype=th.float64)
-    mixed = SoftModularNet._mix(probs[0], th.eye(net.num_modules, dtype=th.float64).expand(BATCH, -1, -1), source_active)
-    assert th.allclose(mixed.sum(-1), th.ones(BATCH, net.num_modules, dtype=th.float64))  # renormalised rows
-    assert th.all(mixed[..., [1, 3]] == 0)  # no weight on inactive sources
+    identity = th.eye(net.num_modules, dtype=th.float64).expand(BATCH, -1, -1)
+    for active in (source_active, source_active.clone().requires_grad_(True)):  # masked softmax, product form
+        mixed = SoftModularNet._mix(logits[0], identity, active)
+        assert th.allclose(mixed.sum(-1), th.ones(BATCH, net.num_modules, dtype=th.float64))  # renormalised rows
+        assert th.all(mixed[..., [1, 3]] == 0)  # no weight on inactive sources
+        assert th.allclose(mixed, renormalised_mix(probs[0], identity, source_active), atol=1e-12)
+
+
+@pytest.mark.parametrize("gap", [60.0, 100.0, 200.0])
+def test_peaked_routing_renormalises_without_underflow(gap):
+    """Trained routing grows peaked. A mask of sources whose routing probabilities are below float32's range must
+    still renormalise over them: outputs and gradients finite and equal to the float64 computation of the
+    definition (p a / sum(p a)). In probability space float32 gave NaN gradients from a logit gap of 100 and NaN
+    outputs at 200 (a joint phase ended in NaN)."""
+    th.manual_seed(0)
+    net = SoftModularNet(OBS_DIM, NUM_TASKS, module_width=16, routing_width=16)
+    with th.no_grad():  # every target's routing strongly prefers source 0; the masks below never select a source 0
+        for head in net.routing_heads:
+            head.bias.copy_(gap * (th.arange(head.bias.numel()) % net.num_modules == 0).float())
+    obs, task = (tensor.float() for tensor in make_inputs(4))
+    single = mask_with(net, [1, 6, 11, 14]).float()
+    per_sample = th.stack([single, mask_with(net, [2, 7, 9, 15]).float(), single, mask_with(net, [3, 5, 10, 13]).float()])
+    for mask in (single, per_sample, per_sample.clone().requires_grad_(True)):
+        net.float().zero_grad()
+        output = net(obs, task, mask)
+        output.square().sum().backward()
+        gradients = [parameter.grad for parameter in net.parameters() if parameter.grad is not None]
+        assert th.isfinite(output).all() and all(th.isfinite(gradient).all() for gradient in gradients)
+        stream, probs, final_weights, _, _ = net.double().routing(obs.double(), task.double())  # the reference
+        rows = mask.detach().double().expand(4, -1).view(4, net.num_layers, net.num_modules)
+        sources, active = stream, th.ones(4, net.num_modules, dtype=th.float64)
+        for layer in range(net.num_layers):
+            inputs = sources.unsqueeze(1).expand(-1, net.num_modules, -1) if layer == 0 else sources
+            if layer > 0:
+                inputs = th.relu(renormalised_mix(probs[layer - 1], sources, active))
+            sources = net._run_modules(layer, None, inputs) * rows[:, layer].unsqueeze(-1)
+            active = rows[:, layer]
+        expected = th.relu(renormalised_mix(final_weights.unsqueeze(1), sources, active).squeeze(1))
+        assert th.allclose(output.double(), expected, rtol=1e-4, atol=1e-5)
 
 
 def test_empty_first_layer_forwards_the_encoding():
     """A layer with no active module is bypassed: with only layer 1's modules, layer 0 forwards ReLU(f(s))."""
     net = make_net(num_layers=2, num_modules=2, module_width=8)
     obs, task = make_inputs()
-    stream, _, _ = net.routing(obs, task)
+    stream = net.routing(obs, task).stream
     out = net(obs, task, mask_with(net, [3]))  # only module 1 of layer 1
     expected = th.relu(th.relu(stream) @ net.module_weights[1][1] + net.module_biases[1][1])
     assert th.allclose(out, expected)

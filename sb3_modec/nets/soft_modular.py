@@ -12,7 +12,11 @@ MoDeC adds a module mask ``m`` in ``{0, 1}^(L * M)`` (row-major: module ``j`` of
 * **Inactive modules are not computed** and are removed from the routing graph: the routing weights into a
   target module are renormalised over the *active* source modules of the previous layer (the same for the
   final mixing weights). The routing network itself does not depend on the mask: it is the task- and
-  state-conditioned soft structure, the mask only prunes the module graph it routes over.
+  state-conditioned soft structure, the mask only prunes the module graph it routes over. The renormalised weights
+  ``p_ij / sum_{k active} p_ik`` are computed from the routing *logits*, as a softmax over the active sources, not
+  by dividing probabilities: trained routing grows peaked (probabilities of 1e-26 were seen on the toy env), and in
+  probability space the sum over a set of unlikely sources underflows (0 / 0 in the forward pass, and earlier its
+  square in the backward pass divides by 0), which ended a joint phase in NaN.
 * **A layer with no active module is bypassed**: each of its module slots passes its routed input through
   unchanged (an identity module), and those ``M`` pass-through vectors are the sources of the next layer. For
   the first layer this forwards ``ReLU(f(s))``. This makes ``K = 1`` (a single module in the whole net) a
@@ -26,11 +30,45 @@ MoDeC adds a module mask ``m`` in ``{0, 1}^(L * M)`` (row-major: module ``j`` of
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch as th
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_modec.nets.deployed_pass import DeployedPlan, deployed_plan
+
+#: Cap of ``z - max active z`` for an inactive source in a renormalisation whose mask carries a gradient (see
+#: :meth:`SoftModularNet._mix`): its weight is multiplied by 0, and exp(30) keeps that product 0, not inf * 0
+INACTIVE_EXPONENT_CAP = 30.0
+
+
+class Routing(NamedTuple):
+    """
+    The routing of a batch of states (:meth:`SoftModularNet.routing`).
+
+    :param stream: ReLU(f(s)), shape (B, W), the first layer's input
+    :param probs: L - 1 tensors (B, M_target, M_source) of routing probabilities, rows summing to one over sources
+    :param final_weights: (B, M) softmax weights of the final mixing over the last layer's modules
+    :param logits: The logits of ``probs``, same shapes
+    :param final_logits: The logits of ``final_weights``
+    """
+
+    stream: th.Tensor
+    probs: list[th.Tensor]
+    final_weights: th.Tensor
+    logits: list[th.Tensor]
+    final_logits: th.Tensor
+
+    def rows(self, index: th.Tensor) -> Routing:
+        """The routing of the states ``index`` (a (P,) index tensor into the batch)."""
+        return Routing(
+            self.stream[index],
+            [prob[index] for prob in self.probs],
+            self.final_weights[index],
+            [logit[index] for logit in self.logits],
+            self.final_logits[index],
+        )
 
 
 class SoftModularNet(nn.Module):
@@ -117,14 +155,13 @@ class SoftModularNet(nn.Module):
             raise ValueError("Module mask selects no module: K must be at least 1")
         return mask
 
-    def routing(self, observation: th.Tensor, task: th.Tensor) -> tuple[th.Tensor, list[th.Tensor], th.Tensor]:
+    def routing(self, observation: th.Tensor, task: th.Tensor) -> Routing:
         """
-        Encode the state and compute the (unmasked) routing probabilities.
+        Encode the state and compute the (unmasked) routing probabilities and their logits.
 
         :param observation: States, shape (B, observation_dim)
         :param task: Task one-hots, shape (B, num_tasks)
-        :return: ReLU(f(s)) of shape (B, W); a list of L - 1 routing tensors of shape (B, M_target, M_source)
-            whose rows sum to one over the sources; the final mixing weights of shape (B, M)
+        :return: the :class:`Routing`
         """
         encoded = self.state_encoder(observation)
         embedding = F.relu(encoded * self.task_embedding(task), inplace=True)  # e = f(s) * h(task)
@@ -133,18 +170,20 @@ class SoftModularNet(nn.Module):
         routing_input = F.relu(hidden)
         probs: list[th.Tensor] = []
         flat_probs: list[th.Tensor] = []
+        square_logits: list[th.Tensor] = []
         for layer in range(self.num_layers):
             if layer > 0:
                 condition = self.routing_conditions[layer - 1](th.cat(flat_probs, dim=-1))
                 routing_input = F.relu(condition * hidden, inplace=True)
             logits = self.routing_heads[layer](routing_input)
             if layer < self.num_layers - 1:
-                prob = th.softmax(logits.view(-1, m, m), dim=-1)
+                square_logits.append(logits.view(-1, m, m))
+                prob = th.softmax(square_logits[-1], dim=-1)
                 probs.append(prob)
                 flat_probs.append(prob.flatten(1))
             else:
-                final_weights = th.softmax(logits, dim=-1)
-        return F.relu(encoded), probs, final_weights
+                final_logits, final_weights = logits, th.softmax(logits, dim=-1)
+        return Routing(F.relu(encoded), probs, final_weights, square_logits, final_logits)
 
     def forward(
         self, observation: th.Tensor, task: th.Tensor, mask: th.Tensor | None = None, state_index: th.Tensor | None = None
@@ -160,46 +199,55 @@ class SoftModularNet(nn.Module):
             ``state_index[i]`` with mask i, and the routing (which the mask does not change) runs once per state
         :return: Latent output of shape (B, output_dim), or (P, output_dim) with ``state_index``
         """
-        stream, probs, final_weights = self.routing(observation, task)
+        routing = self.routing(observation, task)
         if state_index is not None:
             if mask is None or mask.dim() != 2 or state_index.dim() != 1:
                 raise ValueError("state_index needs (P,) indices and a (P, N) mask per row")
-            stream, final_weights = stream[state_index], final_weights[state_index]
-            probs = [prob[state_index] for prob in probs]
+            routing = routing.rows(state_index)
         if mask is None:  # m_full: every module of every layer, no masking or renormalisation of the routing
-            latent = self._full_forward(stream, probs, final_weights)
+            latent = self._full_forward(routing)
         else:
-            mask = self.check_mask(mask, stream.shape[0])
+            mask = self.check_mask(mask, routing.stream.shape[0])
             if mask.dim() == 1:
-                latent = self._sparse_forward(stream, probs, final_weights, mask)
+                latent = self._sparse_forward(routing, mask)
             else:
-                latent = self._dense_forward(stream, probs, final_weights, mask)
+                latent = self._dense_forward(routing, mask)
         return self.output_layer(latent)
 
-    def _full_forward(self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor) -> th.Tensor:
+    def _full_forward(self, routing: Routing) -> th.Tensor:
         """Every module (soft modularization itself): a softmax row already sums to one, nothing is renormalised."""
-        sources = self._run_modules(0, None, stream.unsqueeze(1).expand(-1, self.num_modules, -1))
+        sources = self._run_modules(0, None, routing.stream.unsqueeze(1).expand(-1, self.num_modules, -1))
         for layer in range(1, self.num_layers):
-            sources = self._run_modules(layer, None, F.relu(th.bmm(probs[layer - 1], sources), inplace=True))
-        return F.relu(th.bmm(final_weights.unsqueeze(1), sources).squeeze(1), inplace=True)
+            sources = self._run_modules(layer, None, F.relu(th.bmm(routing.probs[layer - 1], sources), inplace=True))
+        return F.relu(th.bmm(routing.final_weights.unsqueeze(1), sources).squeeze(1), inplace=True)
 
     @staticmethod
-    def _mix(weights: th.Tensor, sources: th.Tensor, active: th.Tensor) -> th.Tensor:
+    def _mix(logits: th.Tensor, sources: th.Tensor, active: th.Tensor) -> th.Tensor:
         """
-        Mix source outputs with routing weights renormalised over the active sources.
+        Mix source outputs with routing weights renormalised over the active sources, from the routing logits (see
+        the module docstring): ``a_j exp(z_ij - m_i) / sum_k a_k exp(z_ik - m_i)``, ``m_i`` the largest active
+        logit of the row, which is ``p_ij / sum_{k active} p_ik`` for a 0/1 activity ``a``.
 
-        :param weights: (B, T, S) routing probabilities, rows over sources
+        A mask without a gradient takes the softmax over the active logits. A mask with a gradient (pi_ms's
+        straight-through masks) takes the product form, through which its gradient flows; there an inactive source
+        whose logit exceeds the active maximum by more than :data:`INACTIVE_EXPONENT_CAP` has its exponent capped, so
+        that its weight stays 0 rather than inf * 0. Only the mask's gradient sees the cap (for such a source it is
+        then e^30 / sum instead of a larger value).
+
+        :param logits: (B, T, S) routing logits, rows over sources
         :param sources: (B, S, W) source outputs
-        :param active: (S,) or (B, S) 0/1 activity of the sources
+        :param active: (S,) or (B, S) 0/1 activity of the sources, at least one active source per row
         :return: (B, T, W) mixed inputs
         """
-        masked = weights * active.unsqueeze(-2)
-        masked = masked / masked.sum(-1, keepdim=True)
-        return th.bmm(masked, sources)
+        active = active.unsqueeze(-2)
+        inactive = active == 0
+        if not active.requires_grad:
+            return th.bmm(th.softmax(logits.masked_fill(inactive, float("-inf")), dim=-1), sources)
+        top = logits.detach().masked_fill(inactive, float("-inf")).amax(-1, keepdim=True)
+        weights = th.exp((logits - top).clamp(max=INACTIVE_EXPONENT_CAP)) * active
+        return th.bmm(weights / weights.sum(-1, keepdim=True), sources)
 
-    def _sparse_forward(
-        self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor, mask: th.Tensor
-    ) -> th.Tensor:
+    def _sparse_forward(self, routing: Routing, mask: th.Tensor) -> th.Tensor:
         """
         One mask for the batch: compute the selected modules only (bypassing layers with none).
 
@@ -208,7 +256,7 @@ class SoftModularNet(nn.Module):
         work than soft modularization itself.
         """
         layer_mask = mask.view(self.num_layers, self.num_modules).bool()
-        sources = stream.unsqueeze(1)  # the first layer's single source: ReLU(f(s))
+        sources = routing.stream.unsqueeze(1)  # the first layer's single source: ReLU(f(s))
         source_index: th.Tensor | None = None  # active source slots of the previous layer (None: all)
         for layer in range(self.num_layers):
             selected = layer_mask[layer].nonzero().squeeze(-1)
@@ -216,20 +264,23 @@ class SoftModularNet(nn.Module):
             if layer == 0:
                 inputs = sources.expand(-1, count if count > 0 else self.num_modules, -1)
             else:
-                weights = probs[layer - 1] if count in (0, self.num_modules) else probs[layer - 1][:, selected]
-                if source_index is not None:
-                    weights = weights[:, :, source_index]
-                    weights = weights / weights.sum(-1, keepdim=True)
+                full_rows = count in (0, self.num_modules)
+                if source_index is None:  # every source active: the probabilities as they are
+                    probs = routing.probs[layer - 1]
+                    weights = probs if full_rows else probs[:, selected]
+                else:  # renormalised over the active sources: a softmax over their logits
+                    logits = routing.logits[layer - 1] if full_rows else routing.logits[layer - 1][:, selected]
+                    weights = th.softmax(logits[:, :, source_index], dim=-1)
                 inputs = F.relu(th.bmm(weights, sources))
             if count == 0:  # bypassed layer: its M slots pass their inputs on
                 sources, source_index = inputs, None
             else:
                 source_index = None if count == self.num_modules else selected
                 sources = self._run_modules(layer, source_index, inputs)
-        last_weights = final_weights
-        if source_index is not None:
-            last_weights = final_weights[:, source_index]
-            last_weights = last_weights / last_weights.sum(-1, keepdim=True)
+        if source_index is None:
+            last_weights = routing.final_weights
+        else:
+            last_weights = th.softmax(routing.final_logits[:, source_index], dim=-1)
         return F.relu(th.bmm(last_weights.unsqueeze(1), sources).squeeze(1))
 
     def _run_modules(self, layer: int, selected: th.Tensor | None, inputs: th.Tensor) -> th.Tensor:
@@ -261,9 +312,7 @@ class SoftModularNet(nn.Module):
         ]
         return th.stack(outputs, dim=1)
 
-    def _dense_forward(
-        self, stream: th.Tensor, probs: list[th.Tensor], final_weights: th.Tensor, mask: th.Tensor
-    ) -> th.Tensor:
+    def _dense_forward(self, routing: Routing, mask: th.Tensor) -> th.Tensor:
         """
         One mask per sample: each module runs only on the rows that select it, routing masked per sample.
 
@@ -276,16 +325,16 @@ class SoftModularNet(nn.Module):
         A mask that carries a gradient (pi_ms's straight-through masks, for its RL term) takes the dense pass: every
         module runs on every row, so the gradient of an inactive module's mask entry sees that module's output.
         """
-        batch_size = stream.shape[0]
+        batch_size = routing.stream.shape[0]
         dense = mask.requires_grad
         layer_mask = mask.view(batch_size, self.num_layers, self.num_modules)
         active = th.ones(batch_size, self.num_modules, device=mask.device)
-        sources = stream  # the first layer's single source, shared by its modules
+        sources = routing.stream  # the first layer's single source, shared by its modules
         for layer in range(self.num_layers):
             if layer == 0:
                 inputs = sources
             else:
-                inputs = F.relu(self._mix(probs[layer - 1], sources, active), inplace=True)
+                inputs = F.relu(self._mix(routing.logits[layer - 1], sources, active), inplace=True)
             active = layer_mask[:, layer]
             bypass = active.sum(-1) == 0  # (B,)
             if dense:
@@ -297,7 +346,7 @@ class SoftModularNet(nn.Module):
                 sources = self._run_modules_per_sample(layer, inputs, active, bypass)
             if bool(bypass.any()):
                 active = th.where(bypass.unsqueeze(-1), th.ones_like(active), active)
-        return F.relu(self._mix(final_weights.unsqueeze(1), sources, active).squeeze(1), inplace=True)
+        return F.relu(self._mix(routing.final_logits.unsqueeze(1), sources, active).squeeze(1), inplace=True)
 
     def _run_modules_per_sample(self, layer: int, inputs: th.Tensor, active: th.Tensor, bypass: th.Tensor) -> th.Tensor:
         """

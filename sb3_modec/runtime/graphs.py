@@ -169,14 +169,14 @@ def selector_graph(layers: list[tuple[np.ndarray, np.ndarray]], observation_dim:
 
 
 def _routing(builder: GraphBuilder, num_layers: int, num_modules: int) -> tuple[str, list[str], str]:
-    """The whole routing network (the generic graph's): ReLU(f(s)) (B, W), L - 1 routing tensors (B, M, M), final weights
-    (B, M)."""
+    """The whole routing network (the generic graph's): ReLU(f(s)) (B, W), the logits of the L - 1 routing tensors
+    (B, M, M) and of the final weights (B, M) (their probabilities condition the later heads)."""
     m = num_modules
     encoded = builder.gemm("observation", builder.external("enc.w"), builder.external("enc.b"))
     embedding = builder.op("Relu", [builder.op("Mul", [encoded, builder.op("MatMul", ["task", builder.external("task.w")])])])
     hidden = builder.gemm(embedding, builder.external("rh.w"), builder.external("rh.b"))
     routing_input = builder.op("Relu", [hidden])
-    probs, flat_probs = [], []
+    routing_logits, flat_probs = [], []
     final = ""
     square = builder.constant(np.array([-1, m, m], dtype=np.int64), "shape.square")
     flat = builder.constant(np.array([-1, m * m], dtype=np.int64), "shape.flat")
@@ -187,12 +187,12 @@ def _routing(builder: GraphBuilder, num_layers: int, num_modules: int) -> tuple[
             routing_input = builder.op("Relu", [builder.op("Mul", [condition, hidden])])
         logits = builder.gemm(routing_input, builder.external(f"head{layer}.w"), builder.external(f"head{layer}.b"))
         if layer < num_layers - 1:
-            prob = builder.op("Softmax", [builder.op("Reshape", [logits, square])], axis=-1)
-            probs.append(prob)
+            routing_logits.append(builder.op("Reshape", [logits, square]))
+            prob = builder.op("Softmax", [routing_logits[-1]], axis=-1)  # conditions the later heads
             flat_probs.append(builder.op("Reshape", [prob, flat]))
         else:
-            final = builder.op("Softmax", [logits], axis=-1)
-    return builder.op("Relu", [encoded]), probs, final
+            final = logits
+    return builder.op("Relu", [encoded]), routing_logits, final
 
 
 def action_head(
@@ -228,11 +228,6 @@ def _head(builder: GraphBuilder, latent: str) -> str:
     low, high = builder.layout.arrays["low"], builder.layout.arrays["high"]
     bounds = None if unit_action_bounds(low, high) else (builder.external("low"), builder.external("high"))
     return action_head(builder, mean, low, high, bounds)
-
-
-def _renormalise(builder: GraphBuilder, weights: str) -> str:
-    axis = builder.constant(np.array([-1], np.int64), "axis.last")
-    return builder.op("Div", [weights, builder.op("ReduceSum", [weights, axis], keepdims=1)])
 
 
 def _template_routing(builder: GraphBuilder, plan: DeployedPlan, encoded: str) -> list[dict[str, str]]:
@@ -370,7 +365,7 @@ def generic_graph(
     """
     m, width = layout.shape("mod0.w")[:2]
     builder = GraphBuilder(layout)
-    stream, probs, final = _routing(builder, num_layers, m)
+    stream, routing_logits, final = _routing(builder, num_layers, m)
     axis1 = builder.constant(np.array([1], np.int64), "axis.1")
     axis0 = builder.constant(np.array([0], np.int64), "axis.0")
     layer_mask = builder.op("Reshape", ["mask", builder.constant(np.array([num_layers, m], np.int64), "shape.mask")])
@@ -379,12 +374,15 @@ def generic_graph(
     expand = builder.constant(np.array([1, m, 1], np.int64), "shape.expand")
     sources = builder.op("Expand", [builder.op("Unsqueeze", [stream, axis1]), expand])
     active = ones
+    minus_infinity = builder.constant(np.float32(-np.inf), "minus_infinity")
 
-    def mix(routing: str, sources: str, active: str) -> str:
-        return builder.op("MatMul", [_renormalise(builder, builder.op("Mul", [routing, active])), sources])
+    def mix(logits: str, sources: str, active: str) -> str:
+        """Renormalised over the active sources as the torch pass does it: a softmax of their logits (no underflow)."""
+        masked = builder.op("Where", [builder.op("Greater", [active, zero]), logits, minus_infinity])
+        return builder.op("MatMul", [builder.op("Softmax", [masked], axis=-1), sources])
 
     for layer in range(num_layers):
-        inputs = sources if layer == 0 else builder.op("Relu", [mix(probs[layer - 1], sources, active)])
+        inputs = sources if layer == 0 else builder.op("Relu", [mix(routing_logits[layer - 1], sources, active)])
         per_module = builder.op("Transpose", [inputs], perm=[1, 0, 2])  # (M, B, W)
         weight = builder.external(f"mod{layer}.w")
         bias = builder.external(f"l{layer}.all.b", f"mod{layer}.b", shape=(m, 1, width))
