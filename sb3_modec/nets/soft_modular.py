@@ -14,7 +14,7 @@ MoDeC adds a module mask ``m`` in ``{0, 1}^(L * M)`` (row-major: module ``j`` of
   final mixing weights). The routing network itself does not depend on the mask: it is the task- and
   state-conditioned soft structure, the mask only prunes the module graph it routes over. The renormalised weights
   ``p_ij / sum_{k active} p_ik`` are computed from the routing *logits*, as a softmax over the active sources, not
-  by dividing probabilities: trained routing grows peaked (probabilities of 1e-26 were seen on the toy env), and in
+  by dividing probabilities: trained routing grows peaked (docs/results/selector_quality.md, seed 5), and in
   probability space the sum over a set of unlikely sources underflows (0 / 0 in the forward pass, and earlier its
   square in the backward pass divides by 0), which ended a joint phase in NaN.
 * **A layer with no active module is bypassed**: each of its module slots passes its routed input through
