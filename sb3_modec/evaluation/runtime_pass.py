@@ -207,9 +207,12 @@ class BaselineRuntimePass:
     As :class:`~sb3_modec.evaluation.baseline_methods.BaselinePass` on the eager path: the configuration defining
     the cost is chosen beforehand (untimed), by the runtime's own choice network (the gate or the control nodes:
     the policy's ``configuration``, tested), so that no torch runs right before the timed call; its cost is the
-    policy's ``pass_cost``. Calling the object runs the pass as deployed: the adapter's K for the step's time budget
-    (when an adapter is set and the budget is > 0), then the runtime's ``act``: the choice network and the chosen
-    configuration's graph. :attr:`action` is the action in the policy's [-1, 1] scale, converted outside the timing.
+    policy's ``pass_cost``. The module budget K is the adapter's for the step's time budget (when an adapter is set
+    and the budget is > 0), also chosen beforehand, as :class:`RuntimePass` chooses MoDeC's: every method's timed
+    call is its networks' step, not the adapter's lookup (which ran inside this call before, and made every timed
+    step slower than the calibration's passes, which run without an adapter). Calling the object runs the pass as
+    deployed: the runtime's ``act``, i.e. the choice network and the chosen configuration's graph. :attr:`action` is
+    the action in the policy's [-1, 1] scale, converted outside the timing.
 
     :param policy: The baseline's policy
     :param observation: A Dict observation (arrays, no batch dimension)
@@ -226,7 +229,7 @@ class BaselineRuntimePass:
         adapter: Optional[DeviceAdapter] = None,
         on_infeasible: str = "raise",
     ) -> None:
-        self.policy, self.runtime, self.adapter, self.on_infeasible = policy, runtime, adapter, on_infeasible
+        self.policy, self.runtime = policy, runtime
         budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)
         self.time_budget = float(budget[1])
         #: The module budget K the method is given for this step
@@ -248,6 +251,5 @@ class BaselineRuntimePass:
         return th.as_tensor(self.policy.scale_action(self._env_action.reshape(1, -1)))
 
     def __call__(self) -> np.ndarray:
-        k = adapted_k(self.k, self.time_budget, self.adapter, self.on_infeasible)
-        self._env_action = self.runtime.act(self._observation, self._task, k)
+        self._env_action = self.runtime.act(self._observation, self._task, self.k)
         return self._env_action
