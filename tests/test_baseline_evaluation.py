@@ -240,9 +240,9 @@ def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baseli
 
 
 def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_baselines):
-    """The adapter's K is chosen when the step is built, not inside the timed call (as MoDeC's runtime step does):
-    the calibration times passes without an adapter, and a lookup inside the call made every evaluation step slower
-    than the calibrated passes (RL-AA on host:onnx violated its budget in 83-100% of the steps)."""
+    """The adapter's K is chosen when the step is built, not inside the timed call (as MoDeC's steps do), on the
+    runtime and on the eager pass: the calibration times passes without an adapter, and a lookup inside the call made
+    every evaluation step slower than the calibrated passes (RL-AA on host:onnx: 83-100% of the steps over budget)."""
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
     method, device = BaselineMethod("RL-AA", one_model_baselines["RL-AA"].policy), load_device("host:onnx")
@@ -253,10 +253,10 @@ def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_bas
     adapter.predict_k = lambda *args, **kwargs: lookups.append(args) or predict_k(*args, **kwargs)
     observation = {**env().reset(seed=0)[0], "budget": np.array([16, budget], dtype=np.float32)}
     with method.using(adapter, on_infeasible="min_k"):
-        step = method.step_pass(observation, device)
-        assert len(lookups) == 1 and step.k == predict_k(np.float32(budget), on_infeasible="min_k")
-        step(), step()
-    assert len(lookups) == 1 and step.action is not None
+        step, eager = method.step_pass(observation, device), method.step_pass(observation)
+        assert len(lookups) == 2 and step.k == eager.k == predict_k(np.float32(budget), on_infeasible="min_k")
+        step(), step(), eager(), eager()
+    assert len(lookups) == 2 and step.action is not None and eager.action is not None
 
 
 @pytest.fixture(scope="module")

@@ -187,6 +187,29 @@ def test_policy_takes_k_from_time_budget(model):
         small.policy.set_device_adapter(adapter)
 
 
+def test_eager_pass_chooses_its_k_before_the_timed_call(model):
+    """The eager pass, like the runtime's, takes the adapter's K when it is built: its timed call sees ``[K, 0]`` and
+    looks nothing up (the calibration's passes, which fit the adapter, run without one)."""
+    policy = model.policy
+    factory = lambda k: (PassCost(k=k, flops=1000 * k, num_kernels=10, param_bytes=100), no_op)  # noqa: E731
+    adapter, _ = fit_device_adapter(LinearDevice(0), factory, 16, EVAL_SAMPLES_PER_K, penalty=EVAL_PENALTY)
+    lookups = []
+    predict_k = adapter.predict_k
+    adapter.predict_k = lambda *args, **kwargs: lookups.append(args) or predict_k(*args, **kwargs)
+    env = make_modec_env(ENV_ID, module_budget=16)
+    budget = float(np.mean(adapter.latency_range_ms))
+    env.set_budget(module_budget=16, time_budget_ms=budget)
+    obs = policy.obs_to_tensor(env.reset(seed=0)[0])[0]
+    try:
+        policy.set_device_adapter(adapter)
+        step = PolicyPass(policy, obs)
+        assert len(lookups) == 1 and int(step.mask.sum()) == predict_k(np.float32(budget))
+        step(), step()
+        assert len(lookups) == 1 and step.obs["budget"][0, 1] == 0
+    finally:
+        policy.set_device_adapter(None)
+
+
 def test_budget_below_minimum(model):
     methods = modec_methods(model.policy, selectors=["ms", "full"])
     kwargs = dict(env_id=ENV_ID, n_episodes=1, samples_per_k=2, env_kwargs=dict(max_episode_steps=5))

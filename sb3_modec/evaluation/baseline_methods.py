@@ -94,9 +94,11 @@ class BaselinePass:
     """
     One batch-1 pass of a baseline on one observation: its :class:`PassCost` and a closure running it.
 
-    The configuration that defines the cost is chosen once beforehand; calling the object runs the pass as deployed:
-    the adapter's K for the step's time budget (when an adapter is set and the budget is > 0), the configuration
-    choice and the chosen configuration's computation, keeping the deterministic action in :attr:`action`.
+    The configuration that defines the cost is chosen once beforehand, with the adapter's K for the step's time
+    budget (when an adapter is set and the budget is > 0; the timed call sees ``[K, 0]``, as MoDeC's
+    :class:`~sb3_modec.evaluation.methods.PolicyPass`); calling the object runs the pass as deployed: the
+    configuration choice and the chosen configuration's computation, keeping the deterministic action in
+    :attr:`action`.
 
     :param policy: The baseline's policy
     :param observation: A Dict observation (arrays, no batch dimension)
@@ -111,23 +113,19 @@ class BaselinePass:
         adapter: Optional[DeviceAdapter] = None,
         on_infeasible: str = "raise",
     ) -> None:
-        self.policy, self.adapter, self.on_infeasible = policy, adapter, on_infeasible
+        self.policy = policy
         budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)
         self.time_budget = float(budget[1])
         #: The module budget K the method is given for this step
-        self.k = self._budget_k(int(budget[0]))
-        chosen = {**observation, "budget": np.array([self.k, self.time_budget], dtype=np.float32)}
+        self.k = adapted_k(int(budget[0]), self.time_budget, adapter, on_infeasible)
+        chosen = {**observation, "budget": np.array([self.k, 0.0], dtype=np.float32)}
         self.obs, _ = policy.obs_to_tensor(chosen)
         self.configuration = policy.configuration(chosen)
         self.cost: PassCost = policy.pass_cost(self.configuration)
         self.action: Optional[th.Tensor] = None
 
-    def _budget_k(self, k: int) -> int:
-        return adapted_k(k, self.time_budget, self.adapter, self.on_infeasible)
-
     def __call__(self) -> th.Tensor:
         with th.no_grad():
-            self.obs["budget"][0, 0] = self._budget_k(int(self.obs["budget"][0, 0]))  # type: ignore[index]
             self.action = self.policy._predict(self.obs, deterministic=True)
         return self.action
 

@@ -149,7 +149,9 @@ class PolicyPass:
     The mask that defines the cost is selected once beforehand (greedily). Calling the object runs the pass, i.e. a
     learned selector (which picks that mask again) and the masked actor, and keeps the deterministic action in
     :attr:`action`. The random selector's mask is drawn beforehand and reused: it costs nothing at inference
-    (see :meth:`MoDeCPolicy.pass_cost`).
+    (see :meth:`MoDeCPolicy.pass_cost`). The device adapter's K for the step's time budget is also chosen
+    beforehand (the timed call sees ``[K, 0]``), as on the deployment runtime: the calibration's passes, which fit
+    the adapter, run without one, so a lookup inside the timed call would make every step slower than calibrated.
 
     :param policy: The policy
     :param obs: Batch-1 Dict observation tensors
@@ -157,9 +159,10 @@ class PolicyPass:
 
     def __init__(self, policy: MoDeCPolicy, obs: dict[str, th.Tensor]) -> None:
         self.policy = policy
-        self.obs = obs
+        k = policy.budget_k(obs["budget"]).to(obs["budget"].dtype)
+        self.obs = {**obs, "budget": th.stack([k, th.zeros_like(k)], dim=1)}
         with th.no_grad():
-            mask = policy.select_mask(obs, deterministic=True)
+            mask = policy.select_mask(self.obs, deterministic=True)
         self.mask = policy.actor.base_net.full_mask(policy.device) if mask is None else mask
         self.cost: PassCost = policy.pass_cost(self.mask)
         self.action: Optional[th.Tensor] = None
