@@ -68,3 +68,11 @@ def run_train_py(algo: str, folder: Path, *args: str) -> subprocess.CompletedPro
     command = [sys.executable, str(ROOT / "train.py"), "--algo", algo, "--env", "sb3_modec/ToyReach-v0"]
     command += ["-f", str(folder / "logs"), "--num-threads", "1", *args]
     return subprocess.run(command, cwd=folder, capture_output=True, text=True, timeout=300, check=False)
+
+
+def count_lookups(adapter) -> list:
+    """Record every ``adapter.predict_k`` call (its arguments) in the returned list; the calls still predict."""
+    lookups = []
+    predict_k = adapter.predict_k
+    adapter.predict_k = lambda *args, **kwargs: lookups.append(args) or predict_k(*args, **kwargs)
+    return lookups

@@ -6,6 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 import torch as th
+from helpers import count_lookups
 from stable_baselines3 import SAC
 
 from sb3_modec import make_modec_env
@@ -248,13 +249,12 @@ def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_bas
     method, device = BaselineMethod("RL-AA", one_model_baselines["RL-AA"].policy), load_device("host:onnx")
     adapter = calibrate_method(method, device, env(), **SMALL).adapter
     budget = float(adapter.latency_range_ms[1])
-    lookups = []
-    predict_k = adapter.predict_k
-    adapter.predict_k = lambda *args, **kwargs: lookups.append(args) or predict_k(*args, **kwargs)
+    expected = adapter.predict_k(np.float32(budget), on_infeasible="min_k")
+    lookups = count_lookups(adapter)
     observation = {**env().reset(seed=0)[0], "budget": np.array([16, budget], dtype=np.float32)}
     with method.using(adapter, on_infeasible="min_k"):
         step, eager = method.step_pass(observation, device), method.step_pass(observation)
-        assert len(lookups) == 2 and step.k == eager.k == predict_k(np.float32(budget), on_infeasible="min_k")
+        assert len(lookups) == 2 and step.k == eager.k == expected
         step(), step(), eager(), eager()
     assert len(lookups) == 2 and step.action is not None and eager.action is not None
 

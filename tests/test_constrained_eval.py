@@ -5,6 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from helpers import count_lookups
 
 from sb3_modec import MoDeC, make_modec_env
 from sb3_modec.cli import main
@@ -193,17 +194,16 @@ def test_eager_pass_chooses_its_k_before_the_timed_call(model):
     policy = model.policy
     factory = lambda k: (PassCost(k=k, flops=1000 * k, num_kernels=10, param_bytes=100), no_op)  # noqa: E731
     adapter, _ = fit_device_adapter(LinearDevice(0), factory, 16, EVAL_SAMPLES_PER_K, penalty=EVAL_PENALTY)
-    lookups = []
-    predict_k = adapter.predict_k
-    adapter.predict_k = lambda *args, **kwargs: lookups.append(args) or predict_k(*args, **kwargs)
-    env = make_modec_env(ENV_ID, module_budget=16)
     budget = float(np.mean(adapter.latency_range_ms))
+    expected = adapter.predict_k(np.float32(budget))
+    lookups = count_lookups(adapter)
+    env = make_modec_env(ENV_ID, module_budget=16)
     env.set_budget(module_budget=16, time_budget_ms=budget)
     obs = policy.obs_to_tensor(env.reset(seed=0)[0])[0]
     try:
         policy.set_device_adapter(adapter)
         step = PolicyPass(policy, obs)
-        assert len(lookups) == 1 and int(step.mask.sum()) == predict_k(np.float32(budget))
+        assert len(lookups) == 1 and int(step.mask.sum()) == expected
         step(), step()
         assert len(lookups) == 1 and step.obs["budget"][0, 1] == 0
     finally:

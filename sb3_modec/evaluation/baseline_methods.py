@@ -58,11 +58,15 @@ def runs_runtime(device: Optional[Device]) -> bool:
     return device is not None and bool(getattr(device, "runs_runtime", False))
 
 
-def adapted_k(k: int, time_budget: float, adapter: Optional[DeviceAdapter], on_infeasible: str) -> int:
-    """The module budget K a baseline runs: the adapter's for the step's time budget when set and > 0, else ``k``."""
+def step_k(observation: dict[str, np.ndarray], adapter: Optional[DeviceAdapter], on_infeasible: str) -> int:
+    """
+    The module budget K a baseline's step runs: the adapter's for the observation's time budget when an adapter is
+    set and the budget is > 0, else the observation's K.
+    """
+    k, time_budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)[:2]
     if adapter is None or time_budget <= 0:
-        return k
-    return int(adapter.predict_k(time_budget, on_infeasible=on_infeasible))
+        return int(k)
+    return int(adapter.predict_k(float(time_budget), on_infeasible=on_infeasible))
 
 
 def make_baseline_pass(
@@ -114,10 +118,8 @@ class BaselinePass:
         on_infeasible: str = "raise",
     ) -> None:
         self.policy = policy
-        budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)
-        self.time_budget = float(budget[1])
         #: The module budget K the method is given for this step
-        self.k = adapted_k(int(budget[0]), self.time_budget, adapter, on_infeasible)
+        self.k = step_k(observation, adapter, on_infeasible)
         chosen = {**observation, "budget": np.array([self.k, 0.0], dtype=np.float32)}
         self.obs, _ = policy.obs_to_tensor(chosen)
         self.configuration = policy.configuration(chosen)

@@ -21,7 +21,7 @@ import torch as th
 from sb3_modec.baselines.budgeted import BudgetedPolicy
 from sb3_modec.devices import PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
-from sb3_modec.evaluation.baseline_methods import BaselinePolicy, adapted_k
+from sb3_modec.evaluation.baseline_methods import BaselinePolicy, step_k
 from sb3_modec.evaluation.methods import PolicyPass
 from sb3_modec.modec.policies import MoDeCPolicy
 
@@ -230,10 +230,8 @@ class BaselineRuntimePass:
         on_infeasible: str = "raise",
     ) -> None:
         self.policy, self.runtime = policy, runtime
-        budget = np.asarray(observation["budget"], dtype=np.float32).reshape(-1)
-        self.time_budget = float(budget[1])
         #: The module budget K the method is given for this step
-        self.k = adapted_k(int(budget[0]), self.time_budget, adapter, on_infeasible)
+        self.k = step_k(observation, adapter, on_infeasible)
         self._observation = np.asarray(observation["observation"], np.float32).reshape(1, -1)
         self._task = np.asarray(observation["task"], np.float32).reshape(1, -1)
         if isinstance(policy, BudgetedPolicy):
