@@ -243,7 +243,7 @@ def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baseli
 def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_baselines):
     """The adapter's K is chosen when the step is built, not inside the timed call (as MoDeC's steps do), on the
     runtime and on the eager pass: the calibration times passes without an adapter, and a lookup inside the call made
-    every evaluation step slower than the calibrated passes (RL-AA on host:onnx: 83-100% of the steps over budget)."""
+    every evaluation step slower than the calibrated passes (docs/results/comparison_toy.md, host rows)."""
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
     method, device = BaselineMethod("RL-AA", one_model_baselines["RL-AA"].policy), load_device("host:onnx")
