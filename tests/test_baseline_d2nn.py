@@ -144,8 +144,8 @@ def test_bad_inputs_raise(trained_model):
         trained_model.predict({key: obs[0][key] for key in ("observation", "task")})
     with pytest.raises(ValueError, match="one observation"):
         trained_model.policy.configuration(stack_observations(obs))
-    # the cheapest configuration (one module: no routing runs) costs 1/8 of the full pass
-    with pytest.raises(ValueError, match="smallest feasible target_budget is 2"):
+    # the cheapest configuration (one module: no routing runs) costs more than 2/16 of the full pass
+    with pytest.raises(ValueError, match="smallest feasible target_budget is 3"):
         make_model(target_budget=1)
     for target in (0, 17, 2.5):
         with pytest.raises(ValueError, match=r"target_budget must be an integer module budget in 1\.\.16"):

@@ -211,10 +211,10 @@ def test_flops_monotone_in_k_and_modules_dominate():
 
 def test_flops_count_matches_a_hand_count():
     net = SoftModularNet(2, 1, num_layers=1, num_modules=2, module_width=4, routing_width=3)
-    # f(s) 2*4 + h 1*4 + routing hidden 4*3 + final head 3*2 + modules 2*4*4 + final mix 2*4
-    assert net.flops() == 8 + 4 + 12 + 6 + 32 + 8
-    # one module: its output is the only source, the final weight is exactly 1, no routing runs: f(s) + the module
-    assert net.flops(th.tensor([1.0, 0.0])) == 8 + 16
+    # f(s, task) (2 + 1)*4 + h 1*4 + routing hidden 4*3 + final head 3*2 + modules 2*4*4 + final mix 2*4
+    assert net.flops() == 12 + 4 + 12 + 6 + 32 + 8
+    # one module: its output is the only source, the final weight is exactly 1, no routing runs: f(s, task) + the module
+    assert net.flops(th.tensor([1.0, 0.0])) == 12 + 16
 
 
 @pytest.mark.parametrize(
@@ -232,3 +232,15 @@ def test_top_k_mask_has_exactly_k_ones():
     k = th.tensor([1, 3, 16, 8])
     masks = top_k_mask(th.randn(4, 16), k)
     assert th.equal(masks.sum(-1).long(), k)
+
+
+@pytest.mark.parametrize("modules", [[5], [0, 4, 8, 12], [3, 6]])
+def test_masks_without_routing_still_read_the_task(modules):
+    # one module, or one per layer: every routing weight is 1 whatever the task, so only f(s, task) can carry it
+    net = make_net(module_width=16)
+    obs = make_inputs(1)[0].expand(NUM_TASKS, -1)
+    task = th.eye(NUM_TASKS, dtype=th.float64)
+    with th.no_grad():
+        outputs = net(obs, task, mask_with(net, modules))
+    for other in outputs[1:]:
+        assert not th.allclose(outputs[0], other, rtol=0.0, atol=1e-6)

@@ -15,7 +15,7 @@ The plan leaves out the work that cannot change the action, which is what makes 
 * **The routing network runs only as far as a mixing needs it.** The mixing into layer ``l`` uses routing head
   ``l - 1`` (the final mixing head ``L - 1``), and head ``j`` needs the probabilities of heads ``0 .. j - 1`` (its
   condition). A pattern whose layers all read single sources (e.g. one module per layer) runs no routing at all:
-  only ``f(s)``, its modules and the action head.
+  only ``f(s, task)``, its modules and the action head.
 * **Renormalised routing over a subset of sources is a softmax over that subset's logits**:
   ``p_ij / sum_{j in A} p_ij = exp(z_ij) / sum_{j in A} exp(z_ij)``, so a partial mixing gathers the logits it
   needs and takes one softmax (2 operators) instead of gathering, summing and dividing probabilities.
@@ -86,9 +86,9 @@ class DeployedPlan:
     def relu_inputs(self) -> list[bool]:
         """
         Per step of :attr:`steps`: whether a single-source input takes a ReLU of its own (not where the source is
-        already non-negative: ReLU(f(s)) or a routed input passed on by a bypassed layer).
+        already non-negative: ReLU(f(s, task)) or a routed input passed on by a bypassed layer).
         """
-        needs, nonnegative = [], self.counts[0] == 0  # a bypassed first layer passes ReLU(f(s)) on
+        needs, nonnegative = [], self.counts[0] == 0  # a bypassed first layer passes ReLU(f(s, task)) on
         for step in self.steps:
             needs.append(step.mixing == "none" and not nonnegative)
             nonnegative = step.count == 0
@@ -112,7 +112,7 @@ class DeployedPlan:
     def flops(self, observation_dim: int, num_tasks: int, width: int, routing_width: int) -> int:
         """Multiply-adds of the pass: every matmul it runs and the weighted sums of its mixings."""
         r = routing_width
-        total = observation_dim * width  # f(s)
+        total = (observation_dim + num_tasks) * width  # f(s, task)
         if self.routing_heads > 0:
             total += num_tasks * width + width * r  # h(task), routing hidden
             for head in range(self.routing_heads):
@@ -127,13 +127,14 @@ class DeployedPlan:
     def kernel_count(self) -> int:
         """
         Operators of the runtime's graph for this pattern, the action head excepted (a test checks it against the
-        graph): ``f(s)`` and ReLU(f(s)) (2); if any routing head runs, the task embedding, routing input and hidden
-        layer (5), per head its ``Gemm``, a later head's condition (``Concat`` from the third head on, ``Gemm``,
-        ``Mul``, ``ReLU``) and the probabilities read from it (see :meth:`_head_kernels`); one ``Gemm`` per module;
-        per mixing the selection of its routing (0-2), the ``Concat`` of separate module outputs, the ``MatMul``, its
-        ReLU and the ``Split`` of its output among several modules; a single-source input's ReLU where needed.
+        graph): the ``Concat`` of state and task, ``f(s, task)`` and its ReLU (3); if any routing head runs, the task
+        embedding, routing input and hidden layer (5), per head its ``Gemm``, a later head's condition (``Concat`` from
+        the third head on, ``Gemm``, ``Mul``, ``ReLU``) and the probabilities read from it (see :meth:`_head_kernels`);
+        one ``Gemm`` per module; per mixing the selection of its routing (0-2), the ``Concat`` of separate module
+        outputs, the ``MatMul``, its ReLU and the ``Split`` of its output among several modules; a single-source
+        input's ReLU where needed.
         """
-        total = 2 + sum(self.counts)
+        total = 3 + sum(self.counts)
         if self.routing_heads > 0:
             total += 5 + sum(self._head_kernels(head) for head in range(self.routing_heads))
         for index, (step, relu) in enumerate(zip(self.steps, self.relu_inputs(), strict=True)):
@@ -188,7 +189,7 @@ def deployed_plan(counts: Sequence[int], num_modules: int) -> DeployedPlan:
     m = num_modules
     if not counts or not all(0 <= count <= m for count in counts) or sum(counts) < 1:
         raise ValueError(f"a count pattern needs 0..{m} modules per layer and at least one in all, got {counts}")
-    # Distinct sources after layer 0: its module outputs, or ReLU(f(s)) passed through a bypass
+    # Distinct sources after layer 0: its module outputs, or ReLU(f(s, task)) passed through a bypass
     sources = counts[0] if counts[0] > 0 else 1
     layers = []
     for count in counts[1:]:

@@ -1,13 +1,22 @@
 """Soft-modular base network with a module mask (the paper's pi_base, sections 3.2 and 4).
 
-Soft modularization (Yang et al. 2020) as the official code does it: a state encoder ``f(s)`` and a task
-embedding ``h(task)`` of equal width, the routing input ``e = f(s) * h(task)``, routing probabilities for the
+Soft modularization (Yang et al. 2020) as the official code does it: a state encoder ``f`` and a task
+embedding ``h(task)`` of equal width, the routing input ``e = f * h(task)``, routing probabilities for the
 connections into layer ``l + 1`` computed from ``e`` and all previous layers' routing probabilities (softmax over
 the *source* modules), ReLU after mixing, each module a ``Linear`` layer, learned softmax weights over the last
 layer's modules, then the output.
 
 MoDeC adds a module mask ``m`` in ``{0, 1}^(L * M)`` (row-major: module ``j`` of layer ``l`` is entry
 ``l * M + j``). Choices made where the paper is silent, and why:
+
+* **The state encoder reads the task as well**: ``f(s, task)`` (one ``Linear`` over the state and the task one-hot),
+  where soft modularization encodes the state alone, ``f(s)``, and lets the task in only through the routing. With
+  every module on, that is enough. With few modules it is not: the routing weights of a layer whose source is a single
+  module are 1 whatever the task, so a mask with one module (or one per layer) made the action *independent of the
+  task* (the same action for every task one-hot, to float precision), and on an env whose state does not show the
+  goal (ToyReach) MoDeC's cheapest masks could not tell the tasks apart. Soft modularization's Meta-World
+  observations carry the goal, which hid this. Reading the task in ``f`` costs ``num_tasks * W`` multiply-adds and
+  gives every mask, down to K = 1, a task-conditioned policy.
 
 * **Inactive modules are not computed** and are removed from the routing graph: the routing weights into a
   target module are renormalised over the *active* source modules of the previous layer (the same for the
@@ -19,7 +28,7 @@ MoDeC adds a module mask ``m`` in ``{0, 1}^(L * M)`` (row-major: module ``j`` of
   square in the backward pass divides by 0), which ended a joint phase in NaN.
 * **A layer with no active module is bypassed**: each of its module slots passes its routed input through
   unchanged (an identity module), and those ``M`` pass-through vectors are the sources of the next layer. For
-  the first layer this forwards ``ReLU(f(s))``. This makes ``K = 1`` (a single module in the whole net) a
+  the first layer this forwards ``ReLU(f(s, task))``. This makes ``K = 1`` (a single module in the whole net) a
   valid input, as the paper samples ``K`` from ``{1, ..., N}``; a bypass costs only the weighted sums of the
   mixing, never a matmul.
 * **Two forward paths with the same numbers**: one mask for the whole batch (always the case at deployment)
@@ -47,7 +56,7 @@ class Routing(NamedTuple):
     """
     The routing of a batch of states (:meth:`SoftModularNet.routing`).
 
-    :param stream: ReLU(f(s)), shape (B, W), the first layer's input
+    :param stream: ReLU(f(s, task)), shape (B, W), the first layer's input
     :param probs: L - 1 tensors (B, M_target, M_source) of routing probabilities, rows summing to one over sources
     :param final_weights: (B, M) softmax weights of the final mixing over the last layer's modules
     :param logits: The logits of ``probs``, same shapes
@@ -109,7 +118,7 @@ class SoftModularNet(nn.Module):
         self.output_dim = module_width if output_dim is None else output_dim
 
         width, m = module_width, num_modules
-        self.state_encoder = nn.Linear(observation_dim, width)  # f(s)
+        self.state_encoder = nn.Linear(observation_dim + num_tasks, width)  # f(s, task)
         self.task_embedding = nn.Linear(num_tasks, width, bias=False)  # h(task)
         # Routing: layer l -> l + 1 probabilities from e and all previous probabilities
         self.routing_hidden = nn.Linear(width, routing_width)
@@ -163,8 +172,8 @@ class SoftModularNet(nn.Module):
         :param task: Task one-hots, shape (B, num_tasks)
         :return: the :class:`Routing`
         """
-        encoded = self.state_encoder(observation)
-        embedding = F.relu(encoded * self.task_embedding(task), inplace=True)  # e = f(s) * h(task)
+        encoded = self.state_encoder(th.cat([observation, task], dim=-1))
+        embedding = F.relu(encoded * self.task_embedding(task), inplace=True)  # e = f(s, task) * h(task)
         m = self.num_modules
         hidden = self.routing_hidden(embedding)
         routing_input = F.relu(hidden)
@@ -256,7 +265,7 @@ class SoftModularNet(nn.Module):
         work than soft modularization itself.
         """
         layer_mask = mask.view(self.num_layers, self.num_modules).bool()
-        sources = routing.stream.unsqueeze(1)  # the first layer's single source: ReLU(f(s))
+        sources = routing.stream.unsqueeze(1)  # the first layer's single source: ReLU(f(s, task))
         source_index: th.Tensor | None = None  # active source slots of the previous layer (None: all)
         for layer in range(self.num_layers):
             selected = layer_mask[layer].nonzero().squeeze(-1)

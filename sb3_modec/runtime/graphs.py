@@ -168,11 +168,17 @@ def selector_graph(layers: list[tuple[np.ndarray, np.ndarray]], observation_dim:
     return builder.model(inputs, outputs, "pi_ms_top_k")
 
 
+def state_encoding(builder: GraphBuilder) -> str:
+    """f(s, task): the state encoder on the state and the task one-hot (see :mod:`sb3_modec.nets.soft_modular`)."""
+    state_and_task = builder.op("Concat", ["observation", "task"], axis=1)
+    return builder.gemm(state_and_task, builder.external("enc.w"), builder.external("enc.b"))
+
+
 def _routing(builder: GraphBuilder, num_layers: int, num_modules: int) -> tuple[str, list[str], str]:
-    """The whole routing network (the generic graph's): ReLU(f(s)) (B, W), the logits of the L - 1 routing tensors
+    """The whole routing network (the generic graph's): ReLU(f(s, task)) (B, W), the logits of the L - 1 routing tensors
     (B, M, M) and of the final weights (B, M) (their probabilities condition the later heads)."""
     m = num_modules
-    encoded = builder.gemm("observation", builder.external("enc.w"), builder.external("enc.b"))
+    encoded = state_encoding(builder)
     embedding = builder.op("Relu", [builder.op("Mul", [encoded, builder.op("MatMul", ["task", builder.external("task.w")])])])
     hidden = builder.gemm(embedding, builder.external("rh.w"), builder.external("rh.b"))
     routing_input = builder.op("Relu", [hidden])
@@ -308,7 +314,7 @@ def template_graph(
     m = layout.shape("mod0.w")[0]
     plan = deployed_plan(counts, m)
     builder = GraphBuilder(layout)
-    encoded = builder.gemm("observation", builder.external("enc.w"), builder.external("enc.b"))
+    encoded = state_encoding(builder)
     stream = builder.op("Relu", [encoded])
     heads = _template_routing(builder, plan, encoded)
 
