@@ -12,7 +12,7 @@ from sb3_modec.callbacks import MoDeCPhaseCallback
 from sb3_modec.modec.ims_training import action_distances
 from sb3_modec.nets.masks import random_mask
 
-PRETRAIN, JOINT, DISTILL = 600, 500, 200
+PRETRAIN, JOINT, DISTILL = 1500, 500, 200  # long enough that the full policy moves: Dist between masks is not noise
 POLICY = dict(module_width=32, routing_width=16, net_arch=[32, 32], ims_arch=[64, 64], ms_arch=[64])
 
 
