@@ -5,8 +5,8 @@
 # --output), on a quiet machine: host timings are measured.
 # Condition grids (targets = target_budget, a pass cost of K / 16 of the full net): two per method, as in
 # docs/results/baselines_toy.md, to keep the cost at 2 trainings per seed for each per-condition method (one training
-# per target): D2NN [5, 16] (5 is its smallest feasible target on the toy entry: its one-module configuration costs
-# 21632 multiply-adds, above 4/16 of its full pass, and train.py refuses 4), DRNet [4, 16]; 16 is full capacity.
+# per target): D2NN [5, 16] (chosen when an earlier cost model made 5 its smallest feasible target; train.py now
+# accepts targets from 2 on, its cheapest configuration being a single module), DRNet [4, 16]; 16 is full capacity.
 # Intermediate targets would add a training per seed each and little information on this env, which does not need
 # capacity (every baseline configuration reached 100% success in baselines_toy.md).
 env: sb3_modec/ToyReach-v0
