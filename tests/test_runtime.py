@@ -330,3 +330,34 @@ def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_p
     )
     for action in (generic, specialised):
         np.testing.assert_allclose(action, expected, atol=1e-5)
+
+
+def test_cells_count_the_steps_on_the_generic_graph(model):
+    """A cell on host:onnx reports how many of its steps found no session and ran the generic graph (and the
+    report shows it): 0 while the mask has its session, every step once it has none; a simulated cell has no count."""
+    from sb3_modec.devices import load_device
+    from sb3_modec.evaluation import run_cell
+    from sb3_modec.evaluation.methods import Method
+    from sb3_modec.evaluation.report import details_table
+    from sb3_modec.evaluation.results import ConstrainedResults
+    from sb3_modec.evaluation.runtime_pass import policy_runtime
+
+    method, device = Method("MoDeC", model.policy, "ms"), load_device("host:onnx")
+    runtime = policy_runtime(model.policy)
+    with_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)  # K = N: the full mask's session
+    sessions = dict(runtime._sessions)
+    runtime._sessions.clear()
+    try:
+        without_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
+    finally:
+        runtime._sessions.update(sessions)
+    simulated = run_cell(method, load_device("orin"), make_modec_env(ENV_ID), 100.0, 1)
+    assert with_sessions.generic_steps == 0 and with_sessions.steps > 0
+    assert without_sessions.generic_steps == without_sessions.steps > 0
+    assert simulated.generic_steps is None and without_sessions.to_dict()["generic_steps"] == without_sessions.steps
+    labels = [without_sessions.device, simulated.device]
+    results = ConstrainedResults(
+        ["MoDeC"], dict.fromkeys(labels, ""), {label: [100.0] for label in labels}, dict.fromkeys(labels, False),
+        [without_sessions, simulated],
+    )  # fmt: skip
+    assert f"| {without_sessions.steps} |" in details_table(results) and "| - |" in details_table(results)

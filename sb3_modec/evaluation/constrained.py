@@ -149,6 +149,7 @@ def _run_episodes(
     policy = method.policy
     online = adapter if isinstance(adapter, OnlineDeviceAdapter) else None
     infeasible_steps = 0
+    generic_steps: Optional[int] = None  # stays None unless the passes run on a deployment runtime
     env.set_budget(module_budget=method.total_modules, time_budget_ms=budget_ms)
     action_space = env.action_space
     assert isinstance(action_space, spaces.Box)
@@ -162,7 +163,11 @@ def _run_episodes(
             step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
             infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
             step = method.step_pass(obs, device)
+            runtime = getattr(step, "runtime", None)
+            misses_before = None if runtime is None else runtime.misses
             latency = device.latency_ms(step.cost, step)
+            if misses_before is not None:
+                generic_steps = (generic_steps or 0) + int(runtime.misses > misses_before)
             if step.action is None:
                 raise RuntimeError(f"device {device.label} did not run the pass")
             if online is not None:
@@ -196,6 +201,7 @@ def _run_episodes(
         mean_k=float(np.mean(ks)),
         feasible=infeasible_steps < len(ks),
         online_adapter=online is not None,
+        generic_steps=generic_steps,
     )
 
 

@@ -32,6 +32,7 @@ CSV_FIELDS = (
     "steps",
     "violations",
     "violation_rate",
+    "generic_steps",
     "mean_flops",
     "mean_latency_ms",
     "mean_k",
@@ -94,7 +95,8 @@ def markdown_table(results: ConstrainedResults) -> str:
 
 def details_table(results: ConstrainedResults) -> str:
     """
-    The other per-cell numbers: mean return, mean latency (ms) and mean K.
+    The other per-cell numbers: mean return, mean latency (ms) and mean K; where some cell ran on the deployment
+    runtime, also its steps on the runtime's generic graph (``-``: a cell whose passes did not run on a runtime).
 
     :param results: The evaluation's results
     """
@@ -103,6 +105,8 @@ def details_table(results: ConstrainedResults) -> str:
         ("Latency", lambda cell: f"{cell.mean_latency_ms:.3g} ms"),
         ("K", lambda cell: f"{cell.mean_k:.1f}" + (f" ({cell.model})" if cell.model else "")),
     ]
+    if any(cell.generic_steps is not None for cell in results.cells):
+        columns.append(("Generic", lambda cell: MISSING if cell.generic_steps is None else str(cell.generic_steps)))
     return "\n".join(_rows(results, columns))
 
 
@@ -172,7 +176,20 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
     for label, description in results.devices.items():
         derived = " Budgets derived from the calibration." if results.derived_budgets[label] else ""
         lines.append(f"- **{label}**: {description}.{derived}")
-    lines += ["", markdown_table(results), "", "Mean return, latency and K of each cell:", "", details_table(results)]
+    generic = (
+        " (Generic: its steps on the deployment runtime's generic graph, a configuration without a specialised "
+        "session, as slow as the full net)"
+        if any(cell.generic_steps is not None for cell in results.cells)
+        else ""
+    )
+    lines += [
+        "",
+        markdown_table(results),
+        "",
+        f"Mean return, latency and K of each cell{generic}:",
+        "",
+        details_table(results),
+    ]
     lines += ["", "Calibration:", "", calibration_table(results), ""]
     lines += [f"![{Path(plot).stem}]({plot})" for plot in plots]
     return "\n".join(lines) + "\n"

@@ -101,6 +101,9 @@ class CellResult:
     :param feasible: Whether K = 1 meets the budget according to the method's adapter (at some step, for a moving one)
     :param online_adapter: Whether the method's adapter refitted itself from the steps' latencies
     :param model: The model of a per-condition method that ran the cell (``"target_budget=8"``)
+    :param generic_steps: Steps whose pass found no specialised session on the deployment runtime and ran its
+        generic (dense) graph, as slow as the full net: the first thing to look at when a host cell violates its
+        budget (``None``: the passes did not run on a runtime)
     :param note: Why a cell without episodes has none, shown in the tables (``"no model"``: no model of a
         per-condition method fits the budget); ``None``: the budget is infeasible (``-``)
     """
@@ -118,6 +121,7 @@ class CellResult:
     online_adapter: bool = False
     model: Optional[str] = None
     note: Optional[str] = None
+    generic_steps: Optional[int] = None
 
     @property
     def violation_rate(self) -> float:
@@ -149,6 +153,7 @@ class CellResult:
             "episodes": 0 if stats is None else len(stats.successes),
             "steps": self.steps,
             "violations": self.violations,
+            "generic_steps": self.generic_steps,
             **{key: None if value is None or math.isnan(value) else value for key, value in values.items()},
         }
 

@@ -127,8 +127,7 @@ class DRNetRuntime(StepRuntime):
         ]
         self._sessions: dict[tuple[int, str], BoundSession] = {}
         self._generic = [self._cell_session(cell, None) for cell in range(self.num_cells)]
-        #: Cell passes that found no session for their pattern and ran the generic cell, and the (cell, pattern)s
-        self.misses = 0
+        #: The (cell, pattern)s of the cell passes counted in :attr:`misses` (no session: the generic cell ran)
         self.missed: set[tuple[int, str]] = set()
         self._warned = False
         self.prepare([(int(cell), str(key)) for cell, key in manifest["sessions"]] if sessions is None else sessions)

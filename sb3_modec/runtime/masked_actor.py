@@ -104,8 +104,7 @@ class MaskedActorRuntime(StepRuntime):
         self._generic = ort.InferenceSession(
             str(self.folder / GENERIC_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
-        #: Calls that found no session for their mask and ran the generic graph; the masks they had
-        self.misses = 0
+        #: The masks of the calls counted in :attr:`misses` (no session: the generic graph ran)
         self.missed_masks: set[str] = set()
         self.calls = 0
         self._warned = False
