@@ -1,5 +1,6 @@
 import json
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +14,7 @@ from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.devices.calibration import fit_device_adapter
 from sb3_modec.envs import ToyReachEnv
 from sb3_modec.evaluation import Method, evaluate_constrained, modec_methods, run_cell
-from sb3_modec.evaluation.constrained import derive_budgets
+from sb3_modec.evaluation.constrained import derive_budgets, warn_if_within_noise
 from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass
 from sb3_modec.evaluation.report import markdown_table, write_report
 
@@ -362,3 +363,15 @@ def test_cli_bad_input_names_the_problem(model, tmp_path, capsys, arguments, mes
         main(["evaluate", *arguments, "--output", str(tmp_path / "out"), "--episodes", "1", "--no-progress"])
     assert error.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_derived_budgets_within_the_calibration_noise_warn():
+    """Budgets a microsecond apart (a method whose latency is flat in K) are one budget within noise: a warning says
+    so; budgets that span more than the calibration's spread do not warn."""
+    with pytest.warns(UserWarning, match="one budget within noise"):
+        warn_if_within_noise([0.285, 0.286, 0.287], [0.2], "host-onnx")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_if_within_noise([0.285, 0.4, 0.6], [0.2], "host-onnx")
+        warn_if_within_noise([0.285, 0.286], [0.0], "orin (simulated)")  # a noise-free model
+        warn_if_within_noise([0.285], [0.2], "host-onnx")

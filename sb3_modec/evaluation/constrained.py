@@ -33,6 +33,7 @@ error; with ``on_infeasible="min_k"`` the method runs K = 1 and every step count
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Optional, Union
@@ -78,6 +79,31 @@ def derive_budgets(adapter: Union[DeviceAdapter, Sequence[DeviceAdapter]], count
     low = min(float(fitted.min_budget_ms) for fitted in adapters)  # type: ignore[arg-type]
     high = max(max(fitted.latency_range_ms[1], fitted.min_budget_ms) for fitted in adapters)  # type: ignore[index,type-var]
     return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(low, high, count)]
+
+
+def warn_if_within_noise(budgets: Sequence[float], safety_margins: Sequence[float], device: str) -> None:
+    """
+    Warn when derived budgets lie closer together than the calibration can tell latencies apart.
+
+    A method whose calibrated latency is nearly flat in K (DS-Net and RL-AA on a small net) derives a range of a
+    few microseconds: its budgets are then one budget, repeated, and the rows of the table test nothing. The
+    calibration's noise is its safety margin (the measured spread factor minus 1) times the lowest budget.
+
+    :param budgets: The derived budgets (ms)
+    :param safety_margins: Safety margins of the calibrations that derived them
+    :param device: Device label, for the message
+    """
+    if len(budgets) < 2 or not safety_margins:
+        return
+    low, high = min(budgets), max(budgets)
+    noise = max(safety_margins) * low
+    if high - low < noise:
+        warnings.warn(
+            f"the derived budgets of {device} span {high - low:.4g} ms ({low:.4g} - {high:.4g} ms), less than the "
+            f"calibration's spread ({noise:.4g} ms): they are one budget within noise; give budgets (--budgets), or "
+            "derive them from another reference method",
+            stacklevel=2,
+        )
 
 
 def check_budgets(budgets: Sequence[float], device: str) -> list[float]:
@@ -280,6 +306,7 @@ def plan_device(
             )
         names = list(calibrations) if reference == ALL_METHODS else [reference or next(iter(calibrations))]
         budgets = derive_budgets([calibrations[name].adapter for name in names], num_budgets)  # type: ignore[misc]
+        warn_if_within_noise(budgets, [calibrations[name].safety_margin for name in names], device.label)
     checked = check_budgets(budgets, device.label)
     minima = [c.min_budget_ms for c in calibrations.values()] + [c.min_budget_ms for cs in conditions.values() for c in cs]
     for budget in checked:
