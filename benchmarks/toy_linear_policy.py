@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> None:
     goals = ToyReachEnv().goals
     rows = [("random actions", success_per_task(None, args.episodes, args.seed))]
     for kp, kd in GAINS:
-        rows.append((f"linear, kp = {kp:g}, kd = {kd:g}", success_per_task(linear_policy(goals, kp, kd), args.episodes, args.seed)))
+        rates = success_per_task(linear_policy(goals, kp, kd), args.episodes, args.seed)
+        rows.append((f"linear, kp = {kp:g}, kd = {kd:g}", rates))
     header = "| policy | " + " | ".join(f"task {task}" for task in range(len(goals))) + " | all tasks |"
     lines = [
         "# Does ToyReach need capacity? A linear policy against random actions",
