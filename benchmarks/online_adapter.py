@@ -91,6 +91,7 @@ def main() -> None:
     parser.add_argument("--refit-every", type=int, default=DEFAULT_REFIT_EVERY)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=RESULTS)
+    parser.add_argument("--beside", default="", help="what else ran on the machine meanwhile (written to the page)")
     args = parser.parse_args()
     th.set_num_threads(1)
     if args.model is not None:
@@ -151,7 +152,7 @@ def main() -> None:
         "",
         f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch {th.__version__} (1 thread). Load average {load_before[0]:.1f} at the start and "
-        f"{os.getloadavg()[0]:.1f} at the end: other developers' tests and trainings shared the 2 cores.",
+        f"{os.getloadavg()[0]:.1f} at the end. Beside it: {args.beside or 'not stated (--beside)'}.",
         "",
         f"{model_text} (MoDeC, pi_ms), env `{ENV_ID}`, {args.episodes} episodes per cell, seed {args.seed}. "
         "Each device is calibrated once, undisturbed (32 env states, 32 samples per K, the 99th-percentile targets "
