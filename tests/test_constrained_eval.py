@@ -367,11 +367,14 @@ def test_cli_bad_input_names_the_problem(model, tmp_path, capsys, arguments, mes
 
 def test_derived_budgets_within_the_calibration_noise_warn():
     """Budgets a microsecond apart (a method whose latency is flat in K) are one budget within noise: a warning says
-    so; budgets that span more than the calibration's spread do not warn."""
+    so; budgets that span more than a pass's latency varies at one K do not warn, even inside the tail's margin."""
+    rng = np.random.default_rng(0)
+    flat = [(k, 0.285 * float(rng.uniform(0.95, 1.05))) for k in range(1, 17) for _ in range(32)]  # IQR ~0.014 ms
     with pytest.warns(UserWarning, match="one budget within noise"):
-        warn_if_within_noise([0.285, 0.286, 0.287], [0.2], "host-onnx")
+        warn_if_within_noise([0.285, 0.286, 0.287], [flat], "host-onnx")
+    tailed = [(k, latency * (3.0 if i % 50 == 0 else 1.0)) for i, (k, latency) in enumerate(flat)]  # a heavy tail
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        warn_if_within_noise([0.285, 0.4, 0.6], [0.2], "host-onnx")
-        warn_if_within_noise([0.285, 0.286], [0.0], "orin (simulated)")  # a noise-free model
-        warn_if_within_noise([0.285], [0.2], "host-onnx")
+        warn_if_within_noise([0.285, 0.35, 0.45], [tailed], "host-onnx")
+        warn_if_within_noise([0.285, 0.286], [[(1, 0.285), (2, 0.285)]], "orin (simulated)")  # noise-free
+        warn_if_within_noise([0.285], [flat], "host-onnx")

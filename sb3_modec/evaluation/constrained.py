@@ -81,27 +81,36 @@ def derive_budgets(adapter: Union[DeviceAdapter, Sequence[DeviceAdapter]], count
     return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(low, high, count)]
 
 
-def warn_if_within_noise(budgets: Sequence[float], safety_margins: Sequence[float], device: str) -> None:
+def warn_if_within_noise(budgets: Sequence[float], samples: Sequence[Sequence[tuple[int, float]]], device: str) -> None:
     """
-    Warn when derived budgets lie closer together than the calibration can tell latencies apart.
+    Warn when derived budgets lie closer together than a pass's latency varies at a fixed K.
 
     A method whose calibrated latency is nearly flat in K (DS-Net and RL-AA on a small net) derives a range of a
-    few microseconds: its budgets are then one budget, repeated, and the rows of the table test nothing. The
-    calibration's noise is its safety margin (the measured spread factor minus 1) times the lowest budget.
+    few microseconds: its budgets are then one budget, repeated, and the rows of the table test nothing. The noise
+    is the interquartile range of the latency at one K (the median over K, the largest over the calibrations that
+    derived the budgets): budgets closer than that are met or missed by the same passes. (Not the safety margin:
+    it bounds the tail, and budgets inside it still tell methods apart, as the full net's violation rates do.)
 
     :param budgets: The derived budgets (ms)
-    :param safety_margins: Safety margins of the calibrations that derived them
+    :param samples: The (K, latency_ms) samples of each calibration that derived them
     :param device: Device label, for the message
     """
-    if len(budgets) < 2 or not safety_margins:
+    if len(budgets) < 2:
         return
-    low, high = min(budgets), max(budgets)
-    noise = max(safety_margins) * low
+    spreads = []
+    for calibration_samples in samples:
+        by_k: dict[int, list[float]] = {}
+        for k, latency in calibration_samples:
+            by_k.setdefault(int(k), []).append(float(latency))
+        spreads.append(float(np.median([np.subtract(*np.percentile(values, [75, 25])) for values in by_k.values()])))
+    if not spreads:
+        return
+    low, high, noise = min(budgets), max(budgets), max(spreads)
     if high - low < noise:
         warnings.warn(
-            f"the derived budgets of {device} span {high - low:.4g} ms ({low:.4g} - {high:.4g} ms), less than the "
-            f"calibration's spread ({noise:.4g} ms): they are one budget within noise; give budgets (--budgets), or "
-            "derive them from another reference method",
+            f"the derived budgets of {device} span {high - low:.4g} ms ({low:.4g} - {high:.4g} ms), less than a "
+            f"pass's latency varies at one K ({noise:.4g} ms, interquartile range): they are one budget within "
+            "noise; give budgets (--budgets), or derive them from another reference method",
             stacklevel=2,
         )
 
@@ -306,7 +315,7 @@ def plan_device(
             )
         names = list(calibrations) if reference == ALL_METHODS else [reference or next(iter(calibrations))]
         budgets = derive_budgets([calibrations[name].adapter for name in names], num_budgets)  # type: ignore[misc]
-        warn_if_within_noise(budgets, [calibrations[name].safety_margin for name in names], device.label)
+        warn_if_within_noise(budgets, [calibrations[name].samples for name in names], device.label)
     checked = check_budgets(budgets, device.label)
     minima = [c.min_budget_ms for c in calibrations.values()] + [c.min_budget_ms for cs in conditions.values() for c in cs]
     for budget in checked:
