@@ -13,7 +13,7 @@ env: sb3_modec/ToyReach-v0
 # 4000 env steps (half the toy entry's 8000), MoDeC's phases scaled alike (5/8 pre-training, 2/8 joint, 1/8
 # distillation): 21 trainings at 8000 steps did not fit one 3-hour session on the 2-core machine (about 30 min each
 # with the rest of the session beside them); at 4000 steps the toy policies reach about 95% rollout success.
-# MoDeC's evaluated success at 4000 steps is far lower (seed 0: 3.3% at K = 1, at most 40%; the baselines 50-100%):
+# MoDeC's evaluated success at 4000 steps is far lower (15-34% per row over 3 seeds, task-reading encoder; the baselines 28-96%):
 # see docs/results/comparison_toy.md; the toy entries' 8000 steps are the fair setting when the machine affords them.
 n_timesteps: 4000
 seeds: [0, 1, 2]
