@@ -227,12 +227,17 @@ def _pooled_bound(
     return float(values[-1] if rank is None else values[rank - 1])
 
 
-def per_k_medians(samples: Sequence[tuple[int, float]]) -> dict[int, float]:
-    """K -> median latency of its samples."""
+def samples_by_k(samples: Sequence[tuple[int, float]]) -> dict[int, list[float]]:
+    """K -> the latencies (ms) of its samples, K in increasing order."""
     by_k: dict[int, list[float]] = {}
     for k, latency in samples:
         by_k.setdefault(int(k), []).append(float(latency))
-    return {k: float(np.median(by_k[k])) for k in sorted(by_k)}
+    return {k: by_k[k] for k in sorted(by_k)}
+
+
+def per_k_medians(samples: Sequence[tuple[int, float]]) -> dict[int, float]:
+    """K -> median latency of its samples."""
+    return {k: float(np.median(latencies)) for k, latencies in samples_by_k(samples).items()}
 
 
 def latency_targets(

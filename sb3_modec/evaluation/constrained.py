@@ -47,6 +47,7 @@ from sb3_modec.common.budgets import MovingBudget, parse_moving_budget
 from sb3_modec.common.wrappers import MAX_TIME_BUDGET_MS, BudgetWrapper, make_modec_env
 from sb3_modec.devices import Device, load_device
 from sb3_modec.devices.adapter import DeviceAdapter
+from sb3_modec.devices.calibration import samples_by_k
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
 from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
@@ -97,12 +98,10 @@ def warn_if_within_noise(budgets: Sequence[float], samples: Sequence[Sequence[tu
     """
     if len(budgets) < 2:
         return
-    spreads = []
-    for calibration_samples in samples:
-        by_k: dict[int, list[float]] = {}
-        for k, latency in calibration_samples:
-            by_k.setdefault(int(k), []).append(float(latency))
-        spreads.append(float(np.median([np.subtract(*np.percentile(values, [75, 25])) for values in by_k.values()])))
+    spreads = [
+        float(np.median([np.subtract(*np.percentile(values, [75, 25])) for values in samples_by_k(calibration).values()]))
+        for calibration in samples
+    ]
     if not spreads:
         return
     low, high, noise = min(budgets), max(budgets), max(spreads)
