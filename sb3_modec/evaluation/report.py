@@ -93,6 +93,11 @@ def markdown_table(results: ConstrainedResults) -> str:
     return "\n".join(_rows(results, columns))
 
 
+def ran_on_runtime(results: ConstrainedResults) -> bool:
+    """Whether some cell's passes ran on a deployment runtime (so that its generic-graph steps were counted)."""
+    return any(cell.generic_steps is not None for cell in results.cells)
+
+
 def details_table(results: ConstrainedResults) -> str:
     """
     The other per-cell numbers: mean return, mean latency (ms) and mean K; where some cell ran on the deployment
@@ -105,7 +110,7 @@ def details_table(results: ConstrainedResults) -> str:
         ("Latency", lambda cell: f"{cell.mean_latency_ms:.3g} ms"),
         ("K", lambda cell: f"{cell.mean_k:.1f}" + (f" ({cell.model})" if cell.model else "")),
     ]
-    if any(cell.generic_steps is not None for cell in results.cells):
+    if ran_on_runtime(results):
         columns.append(("Generic", lambda cell: MISSING if cell.generic_steps is None else str(cell.generic_steps)))
     return "\n".join(_rows(results, columns))
 
@@ -179,7 +184,7 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
     generic = (
         " (Generic: its steps on the deployment runtime's generic graph, a configuration without a specialised "
         "session, as slow as the full net)"
-        if any(cell.generic_steps is not None for cell in results.cells)
+        if ran_on_runtime(results)
         else ""
     )
     lines += [
