@@ -194,7 +194,6 @@ def calibrate(args: argparse.Namespace) -> None:
         args.penalty,
         args.safety_margin,
         args.seed,
-        num_states=args.num_states,
         quantile=args.quantile,
     )
     calibration.adapter.save(args.output)
@@ -289,7 +288,6 @@ def add_calibration_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="fixed headroom, a fraction of the latency (default: measured from the device's latency spread)",
     )
-    parser.add_argument("--num-states", type=int, default=DEFAULT_NUM_STATES, help="env states the calibration times")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (host timings depend on it)")
 
@@ -361,6 +359,12 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     evaluate_parser.add_argument("--output", required=True, help="folder for the report, CSV, JSON and plots")
     evaluate_parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     add_calibration_arguments(evaluate_parser)
+    evaluate_parser.add_argument(
+        "--num-states",
+        type=int,
+        default=DEFAULT_NUM_STATES,
+        help="env states each per-condition model (D2NN, DRNet) is timed on (adaptive methods calibrate in their episodes)",
+    )
     evaluate_parser.set_defaults(func=evaluate)
 
     calibrate_parser = commands.add_parser("calibrate", help="fit a device adapter (time budget -> K) on a device")

@@ -148,3 +148,18 @@ def test_targets_cap_k_across_a_gap(tmp_path):
     adapter.save(tmp_path / "adapter.json")
     loaded = DeviceAdapter.load(tmp_path / "adapter.json")
     np.testing.assert_array_equal(loaded.predict_k(budgets), adapter.predict_k(budgets))
+
+
+def test_a_budget_every_target_fits_runs_every_module():
+    """Targets not monotone in K (K = 12 slower than K = 16): pi_da's fit stays below N at the top of its range, but a
+    budget that every calibrated target fits runs K = N, and one just below the largest target does not."""
+    from sb3_modec.devices.calibration import fit_percentile_adapter
+
+    rng = np.random.default_rng(0)
+    medians = {k: 1.0 + 0.04 * k + (0.3 if k == 12 else 0.0) for k in range(1, 17)}
+    samples = [(k, medians[k] * rng.uniform(1.0, 1.1)) for k in medians for _ in range(32)]
+    adapter, targets = fit_percentile_adapter(samples, 16)
+    top = max(targets.targets_ms.values())
+    assert np.floor(adapter.output(top) + 1e-3) < 16  # the fit alone would not run every module there
+    assert adapter.predict_k(top) == 16
+    assert adapter.predict_k(np.nextafter(np.float32(top), np.float32(0))) < 16

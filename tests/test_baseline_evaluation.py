@@ -100,7 +100,7 @@ def test_one_model_baseline_flops_fall_with_the_budget(one_model_baselines, name
     """On the same start states, the adapter's K for the lowest time budget gives cheaper passes than for a loose one."""
     policy = one_model_baselines[name].policy
     method, device = BaselineMethod(name, policy), load_device("orin")
-    calibration = calibrate_method(method, device, env(), **SMALL)
+    calibration = calibrate_method(method, device, env(), samples_per_k=2)
     adapter = calibration.adapter
     low, high = adapter.min_budget_ms, adapter.latency_range_ms[1] * 2
     cells = [run_cell(method, device, env(), budget, 2, adapter=adapter) for budget in (high, low)]
@@ -185,7 +185,7 @@ def test_baseline_pass_runs_the_adapters_k(one_model_baselines):
     """The timed pass converts the time budget with the adapter, and the gate honours that K."""
     policy = one_model_baselines["DS-Net"].policy
     method, device = BaselineMethod("DS-Net", policy), load_device("orin")
-    adapter = calibrate_method(method, device, env(), **SMALL).adapter
+    adapter = calibrate_method(method, device, env(), samples_per_k=2).adapter
     observation = env().reset(seed=0)[0]
     observation["budget"] = np.array([16.0, adapter.min_budget_ms], dtype=np.float32)
     with method.using(adapter, on_infeasible="min_k"):
@@ -199,7 +199,8 @@ def test_baseline_pass_runs_the_adapters_k(one_model_baselines):
 def test_budgets_derived_over_every_adaptive_method(one_model_baselines):
     device = FlopsDevice()
     adapters = [
-        calibrate_method(BaselineMethod(n, m.policy), device, env(), **SMALL).adapter for n, m in one_model_baselines.items()
+        calibrate_method(BaselineMethod(n, m.policy), device, env(), samples_per_k=2).adapter
+        for n, m in one_model_baselines.items()
     ]
     budgets = derive_budgets(adapters, 3)
     assert budgets[0] == pytest.approx(min(a.min_budget_ms for a in adapters), abs=1e-3)
@@ -247,7 +248,7 @@ def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_bas
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
     method, device = BaselineMethod("RL-AA", one_model_baselines["RL-AA"].policy), load_device("host:onnx")
-    adapter = calibrate_method(method, device, env(), **SMALL).adapter
+    adapter = calibrate_method(method, device, env(), samples_per_k=2).adapter
     budget = float(adapter.latency_range_ms[1])
     expected = adapter.predict_k(np.float32(budget), on_infeasible="min_k")
     lookups = count_lookups(adapter)

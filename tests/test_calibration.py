@@ -9,19 +9,19 @@ from sb3_modec import MoDeC, make_modec_env
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.calibration import fit_percentile_adapter, latency_targets, quantile_bound_rank, spread_factor
 from sb3_modec.evaluation import Method
-from sb3_modec.evaluation.methods import calibrate_method
+from sb3_modec.evaluation.methods import calibrate_method, env_action
 from sb3_modec.evaluation.states import rollout_states
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 
 
 class JitterDevice(Device):
-    """Latency (1 + 0.05 K) ms times a seeded lognormal jitter; records the input and mask of every pass it times."""
+    """Latency (1 + 0.05 K) ms times a seeded lognormal jitter; records the input, mask and action of every pass."""
 
     def __init__(self, sigma: float = 0.05, seed: int = 0) -> None:
         super().__init__(name=f"jitter{sigma}", simulated=True)
         self.sigma, self.rng = sigma, np.random.default_rng(seed)
-        self.seen: list[tuple[int, bytes, bytes]] = []
+        self.seen: list[tuple[int, bytes, bytes, object]] = []
 
     @property
     def description(self) -> str:
@@ -31,7 +31,7 @@ class JitterDevice(Device):
         run_pass()
         if hasattr(run_pass, "obs"):
             obs = run_pass.obs["observation"].numpy().tobytes()
-            self.seen.append((cost.k, obs, run_pass.mask.numpy().tobytes()))
+            self.seen.append((cost.k, obs, run_pass.mask.numpy().tobytes(), run_pass.action))
         return (1.0 + 0.05 * cost.k) * math.exp(self.sigma * self.rng.standard_normal())
 
 
@@ -91,19 +91,29 @@ def model() -> MoDeC:
     return MoDeC("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=dict(module_width=16, net_arch=[32]), seed=0)
 
 
-def test_calibration_times_every_k_on_many_states(model):
+def test_calibration_times_every_k_in_its_own_episodes(model):
+    """Each calibration step times one K on the env's current state and applies that pass's action, as an episode."""
     env = make_modec_env(ENV_ID)
     device = JitterDevice()
-    calibration = calibrate_method(Method("MoDeC", model.policy, "ms"), device, env, samples_per_k=32, num_states=32)
-    assert calibration.num_states == 32 and len(calibration.samples) == 16 * 32
+    calibration = calibrate_method(Method("MoDeC", model.policy, "ms"), device, env, samples_per_k=32)
+    assert len(calibration.samples) == 16 * 32
     assert calibration.margin_derived and 0 < calibration.safety_margin <= calibration.adapter.spread - 1
+    timed = device.seen[2 * 16 :]  # after the warmup (2 passes per K on the first state)
+    assert [k for k, *_ in timed] == [k for k, _ in calibration.samples] == list(range(1, 17)) * 32  # round-robin
     for k in range(1, 17):
-        timed = [(obs, mask) for k_, obs, mask in device.seen if k_ == k]
-        assert len({obs for obs, _ in timed}) == 32  # 32 distinct states per K
-    masks_per_k = [len({mask for k_, _, mask in device.seen if k_ == k}) for k in range(2, 16)]
+        # 32 steps per K, of different episodes' stages (the toy env's start states repeat across its episodes)
+        assert len({obs for k_, obs, *_ in timed if k_ == k}) >= 24
+    assert calibration.num_states == len({obs for _, obs, *_ in timed}) > 32
+    masks_per_k = [len({mask for k_, _, mask, _ in timed if k_ == k}) for k in range(2, 16)]
     assert max(masks_per_k) > 1  # pi_ms picks different masks on different states: those are what get timed
-    order = [k for k, _ in calibration.samples]
-    assert order[:32] == list(range(1, 17)) * 2  # round-robin over K
+    # the states are the env's, stepped with each timed pass's action (K = 1, 2, ... in turn), resets included
+    replay = make_modec_env(ENV_ID)
+    obs, _ = replay.reset(seed=0)
+    for _, timed_obs, _, action in timed:
+        assert obs["observation"].tobytes() == timed_obs
+        obs, _, terminated, truncated, _ = replay.step(env_action(model.policy, action))
+        if terminated or truncated:
+            obs, _ = replay.reset()
 
 
 def test_rollout_states_are_distinct_and_reproducible(model):

@@ -54,7 +54,9 @@ class DeviceAdapter:
     budget. This is this package's addition to the paper's pi_da: a piecewise-linear fit is not identified between
     calibrated latencies far apart (on the deployment runtime K = 1 runs no routing network and K = 2 often runs all
     of it, see :mod:`sb3_modec.nets.deployed_pass`), and L_DA alone may put its rise anywhere in such a gap, i.e.
-    predict a K for a budget below that K's measured need.
+    predict a K for a budget below that K's measured need. Conversely, a budget that every calibrated target fits
+    runs K = N: the calibration measured that every K meets it, while the fit, which follows the lower envelope of
+    targets that are not monotone in K (eq. 13's penalty), can stay below N at the top of its range and waste it.
 
     Budgets below what K = 1 needs (:attr:`min_budget_ms`): with ``on_infeasible="raise"`` (default)
     :meth:`predict_k` raises a ``ValueError`` naming the budget and the minimum; with ``on_infeasible="min_k"``
@@ -236,6 +238,7 @@ class DeviceAdapter:
             fits = needs[None, :] <= budgets.astype(np.float32).reshape(-1, 1)
             cap = np.where(fits, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
             k = np.minimum(k, cap)
+            k = np.where(fits.all(axis=1).reshape(budgets.shape), self.num_modules, k)  # every K measured to fit
         k = np.where(below, 1, k)
         return int(k) if k.ndim == 0 else k
 

@@ -61,6 +61,7 @@ def collect_latency_samples(
     samples_per_k: int = DEFAULT_SAMPLES_PER_K,
     warmup: int = DEFAULT_WARMUP,
     label_by_budget: bool = False,
+    next_input: Optional[Callable[[object], PassFactory]] = None,
 ) -> list[tuple[int, float]]:
     """
     Measure (or model, or replay) the latency of passes with each number of modules K, over several inputs.
@@ -73,6 +74,11 @@ def collect_latency_samples(
     of biasing some of them. Round ``r`` times input ``r mod len(factories)`` for every K, so each K sees
     ``min(samples_per_k, len(factories))`` distinct inputs.
 
+    With ``next_input``, the inputs come from a process the passes act on (an env's episodes, see
+    :func:`sb3_modec.evaluation.methods.calibrate_method`): ``pass_factory`` is the first input's factory, and after
+    each timed pass ``next_input(the pass)`` gives the next input's (untimed), so that sample ``i`` is timed on the
+    input the previous ``i`` passes led to. The warmup runs on the first input.
+
     :param device: the device
     :param pass_factory: ``pass_factory(k)`` gives the cost of a pass with ``k`` active modules and a closure running
         it; or a sequence of such factories, one per input
@@ -82,6 +88,8 @@ def collect_latency_samples(
     :param label_by_budget: ``ks`` are module budgets given to a method that may run a cheaper pass (a baseline's
         configuration whose ``PassCost.k`` is the smallest K covering it): label each sample by the budget it
         was given instead of checking that the pass's ``k`` equals it
+    :param next_input: ``next_input(run_pass)``, called after each timed pass: the factory of the next input
+        (``None``: the inputs are the given factories)
     :return: (K, latency_ms) pairs, in the order they were taken
     """
     factories = [pass_factory] if callable(pass_factory) else list(pass_factory)
@@ -95,23 +103,28 @@ def collect_latency_samples(
         raise ValueError(f"samples_per_k must be >= 1, got {samples_per_k}")
     if warmup < 0:
         raise ValueError(f"warmup must be >= 0, got {warmup}")
+    if next_input is not None and len(factories) != 1:
+        raise ValueError(f"with next_input, give the first input's factory alone, got {len(factories)} factories")
     used = factories[:samples_per_k]  # inputs that round-robin reaches
 
-    def build(k: int, index: int) -> tuple[PassCost, Callable[[], object]]:
-        cost, run_pass = used[index % len(used)](k)
+    def build(factory: PassFactory, k: int) -> tuple[PassCost, Callable[[], object]]:
+        cost, run_pass = factory(k)
         if cost.k != k and not label_by_budget:
             raise ValueError(f"pass_factory({k}) returned a PassCost with k={cost.k}")
         return cost, run_pass
 
     for k in ks:
         for i in range(warmup):
-            device.latency_ms(*build(k, i))
-    samples = []
+            device.latency_ms(*build(used[i % len(used)], k))
+    samples, current = [], used[0]
     for r in range(samples_per_k):
         for k in ks:
             # built right before it is timed, as an episode builds each step's pass (its selection and bookkeeping
             # run untimed in between): a pass timed again and again in a tight loop runs on warmer caches
-            samples.append((k, device.latency_ms(*build(k, r))))
+            cost, run_pass = build(current if next_input is not None else used[r % len(used)], k)
+            samples.append((k, device.latency_ms(cost, run_pass)))
+            if next_input is not None:
+                current = next_input(run_pass)
     return samples
 
 

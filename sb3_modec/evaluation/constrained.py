@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
 from tqdm.auto import tqdm
 
@@ -51,9 +50,16 @@ from sb3_modec.devices.calibration import samples_by_k
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
 from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
-from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_QUANTILE, EVAL_SAMPLES_PER_K, EvaluationMethod, calibrate_method
+from sb3_modec.evaluation.methods import (
+    EVAL_PENALTY,
+    EVAL_QUANTILE,
+    EVAL_SAMPLES_PER_K,
+    EvaluationMethod,
+    calibrate_method,
+    env_action,
+)
 from sb3_modec.evaluation.results import NO_MODEL, Budget, Calibration, CellResult, ConstrainedResults
-from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
+from sb3_modec.evaluation.states import DEFAULT_NUM_STATES
 
 ON_INFEASIBLE_CELLS = ("skip", "min_k")
 DEFAULT_NUM_BUDGETS = 5
@@ -65,10 +71,12 @@ ALL_METHODS = "all"
 
 def derive_budgets(adapter: Union[DeviceAdapter, Sequence[DeviceAdapter]], count: int = DEFAULT_NUM_BUDGETS) -> list[float]:
     """
-    ``count`` budgets spread evenly over a device's calibrated range: from what K = 1 needs to the slowest sample.
+    ``count`` budgets spread evenly over a device's calibrated range: from what K = 1 needs to the largest
+    calibrated latency (the budget the slowest K needs, with the percentile calibration: there every K fits, so the
+    highest budget affords K = N, see :class:`~sb3_modec.devices.adapter.DeviceAdapter`).
 
     :param adapter: The fitted adapter of the reference method on the device, or several adapters: then the range
-        runs from the least any of them needs for K = 1 to the slowest sample of any
+        runs from the least any of them needs for K = 1 to the largest calibrated latency of any
     :param count: Number of budgets
     :return: Budgets in ms, rounded up to the microsecond (so the lowest one stays feasible)
     """
@@ -127,15 +135,6 @@ def check_budgets(budgets: Sequence[float], device: str) -> list[float]:
         if not 0 < budget <= MAX_TIME_BUDGET_MS:
             raise ValueError(f"time budget {budget} ms for device {device} is outside (0, {MAX_TIME_BUDGET_MS}] ms")
     return [float(budget) for budget in budgets]
-
-
-def env_action(policy: Any, action: th.Tensor) -> np.ndarray:
-    """The env action of a batch-1 actor output, post-processed as ``policy.predict`` does."""
-    actions = action.cpu().numpy().reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
-    if policy.squash_output:
-        actions = policy.unscale_action(actions)
-    assert isinstance(policy.action_space, spaces.Box)
-    return np.clip(actions, policy.action_space.low, policy.action_space.high)[0]
 
 
 def run_cell(
@@ -266,7 +265,6 @@ def plan_device(
     num_budgets: int,
     calibration_kwargs: dict[str, Any],
     on_infeasible: str,
-    states: Optional[Mapping[str, Sequence[dict[str, np.ndarray]]]] = None,
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
     reference: Optional[str] = None,
     num_states: int = DEFAULT_NUM_STATES,
@@ -282,7 +280,6 @@ def plan_device(
     :param num_budgets: Number of derived budgets
     :param calibration_kwargs: Keyword arguments of :func:`calibrate_method`
     :param on_infeasible: ``"skip"`` or ``"min_k"``
-    :param states: Method name -> its calibration states (``None``: each calibration rolls its own out)
     :param moving_budgets: Moving budgets (or their specifications, see
         :func:`~sb3_modec.common.budgets.parse_moving_budget`: ``"walk"`` spans the device's lowest to highest budget)
         added after the fixed budgets
@@ -292,9 +289,7 @@ def plan_device(
     :param check_feasible: Raise for a budget no method can meet (with ``on_infeasible="skip"``)
     """
     calibrations = {
-        method.name: calibrate_method(
-            method, device, envs[method.name], states=None if states is None else states[method.name], **calibration_kwargs
-        )
+        method.name: calibrate_method(method, device, envs[method.name], **calibration_kwargs)
         for method in methods
         if method.adaptive
     }
@@ -392,8 +387,8 @@ def evaluate_constrained(
     :param seed: Seed of the episodes' first reset and of the devices' jitter
     :param progress_bar: Show a tqdm progress bar per device
     :param env_kwargs: Passed to ``gym.make``
-    :param num_states: Distinct env states each calibration times every K on (rolled out once per method and
-        shared by the devices)
+    :param num_states: Distinct env states each per-condition model is timed on (its own rollouts; the adaptive
+        methods calibrate in their own episodes, see :func:`~sb3_modec.evaluation.methods.calibrate_method`)
     :param online_adapter: ``True``, or keyword arguments of
         :class:`~sb3_modec.devices.online_adapter.OnlineDeviceAdapter`: every adaptive cell starts from its
         calibration and refits pi_da from the latency of each step it runs
@@ -424,11 +419,6 @@ def evaluate_constrained(
     calibration_kwargs = dict(
         samples_per_k=samples_per_k, penalty=penalty, quantile=quantile, safety_margin=safety_margin, seed=seed
     )
-    states = {}
-    for method in methods:
-        if method.adaptive:
-            with method.using():
-                states[method.name] = rollout_states(method.policy, envs[method.name], num_states, seed)
     plans = [
         plan_device(
             device,
@@ -438,7 +428,6 @@ def evaluate_constrained(
             num_budgets,
             calibration_kwargs,
             on_infeasible,
-            states,
             moving_budgets,
             reference,
             num_states,

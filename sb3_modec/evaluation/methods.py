@@ -26,7 +26,7 @@ from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.calibration import PassFactory, collect_latency_samples, fit_percentile_adapter
 from sb3_modec.evaluation.results import Calibration
-from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
+from sb3_modec.evaluation.states import rollout_states, state_key
 from sb3_modec.modec.policies import MoDeCPolicy
 
 #: Selectors whose network runs inside the timed pass (the others choose their mask for free, see ``pass_cost``)
@@ -227,6 +227,54 @@ def using_method(method: Method, adapter: Optional[DeviceAdapter] = None, on_inf
         policy.set_device_adapter(saved[2], saved[3])
 
 
+def env_action(policy: Any, action: th.Tensor) -> np.ndarray:
+    """The env action of a batch-1 actor output, post-processed as ``policy.predict`` does."""
+    actions = action.cpu().numpy().reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
+    if policy.squash_output:
+        actions = policy.unscale_action(actions)
+    assert isinstance(policy.action_space, spaces.Box)
+    return np.clip(actions, policy.action_space.low, policy.action_space.high)[0]
+
+
+class CalibrationEpisodes:
+    """
+    The inputs of an in-episode calibration: the env's current observation, stepped with each timed pass's action.
+
+    ``first()`` is the pass factory of the first reset's observation; ``next_input(run_pass)`` (the ``next_input`` of
+    :func:`~sb3_modec.devices.calibration.collect_latency_samples`) applies the action of the pass just timed, as
+    an evaluation episode does (untimed: the action's conversion, the env's step, a reset at an episode's end), and
+    returns the next observation's factory. :attr:`num_states` counts the distinct states timed.
+
+    :param method: The method, with its selector set
+    :param device: The device being calibrated (its passes run on the deployment runtime where it ``runs_runtime``)
+    :param env: Env with MoDeC's Dict observation
+    :param seed: Seed of the first reset (the later ones continue its RNG)
+    """
+
+    def __init__(self, method: EvaluationMethod, device: Device, env: BudgetWrapper, seed: int) -> None:
+        self.method, self.device, self.env = method, device, env
+        self.observation, _ = env.reset(seed=seed)
+        self._timed: set[bytes] = set()
+
+    @property
+    def num_states(self) -> int:
+        """Distinct (observation, task) states the timed passes ran on."""
+        return len(self._timed)
+
+    def first(self) -> PassFactory:
+        """The pass factory of the current observation."""
+        return self.method.pass_factory(self.observation, self.device)
+
+    def next_input(self, run_pass: Any) -> PassFactory:
+        """Apply the timed pass's action and return the next observation's pass factory."""
+        self._timed.add(state_key(self.observation))
+        if run_pass.action is None:
+            raise RuntimeError(f"device {self.device.label} did not run the calibration pass")
+        obs, _, terminated, truncated, _ = self.env.step(env_action(self.method.policy, run_pass.action))
+        self.observation = self.env.reset()[0] if terminated or truncated else obs
+        return self.first()
+
+
 def calibrate_method(
     method: EvaluationMethod,
     device: Device,
@@ -235,22 +283,33 @@ def calibrate_method(
     penalty: float = EVAL_PENALTY,
     safety_margin: Optional[float] = None,
     seed: int = 0,
-    num_states: int = DEFAULT_NUM_STATES,
     quantile: float = EVAL_QUANTILE,
     states: Optional[Sequence[dict[str, np.ndarray]]] = None,
 ) -> Calibration:
     """
     Fit the method's device adapter on the device from passes on many env states, on a high latency percentile.
 
-    1. States: ``num_states`` distinct states of seeded rollouts of the method's own policy
-       (:func:`~sb3_modec.evaluation.states.rollout_states`), so that every K is timed on the masks the method's
-       selector picks on the states the evaluation will visit (not on one observation's mask).
-    2. Samples: :func:`~sb3_modec.devices.calibration.collect_latency_samples`, round-robin over K (drift spreads
-       over every K), round ``r`` on state ``r mod num_states``: each K sees ``min(samples_per_k, num_states)``
-       distinct states.
-    3. Fit: :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`: per-K medians times the spread factor
-       measured on the device (the ``quantile`` of the pooled latency / median ratios, upper-bounded at 90%
-       confidence), then L_DA (eq. 13) on those targets. The safety margin is that spread minus 1.
+    1. Samples (:func:`~sb3_modec.devices.calibration.collect_latency_samples`), round-robin over K (drift spreads
+       over every K), taken **in the method's own episodes** (:class:`CalibrationEpisodes`): each env step times the
+       pass at one K on the env's current observation and applies that pass's action, so that
+
+       - the timed states are those the method visits when it runs every K, not only the full net's (a calibration
+         on full-K rollouts never timed the states that cheap masks lead to, nor their masks);
+       - each timed pass follows what precedes a pass in an evaluation episode: the previous action's conversion,
+         the env's step and wrappers, the pass's construction. On the host a pass timed right after another (on
+         fixed states) ran on warmer caches and its samples sat below the evaluation's steps at the same K, a gap
+         the targets of the fastest-fitting K had no headroom for.
+
+       ``N x samples_per_k`` steps in all: each K is timed on ``samples_per_k`` states of different steps (distinct
+       unless the env repeats a state). With ``states`` given, each K is timed on those instead (round ``r`` on state
+       ``r mod len(states)``), with no env step in between.
+    2. Fit: :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`: per-K medians and the spread measured on
+       the device (the ``quantile`` of the pooled deviations from the medians, upper-bounded at 90% confidence),
+       then L_DA (eq. 13) on those targets.
+
+    On the deployment runtime the method's runtime is exported first, on
+    :data:`~sb3_modec.evaluation.runtime_pass.EXPORT_STATES` states of its own rollouts (sessions for the masks pi_ms
+    picks there at every K), and a pass whose mask has no session gets one before it is timed.
 
     :param method: An adaptive method (MoDeC's, or a one-model baseline's: its samples are labelled by the module
         budget K it was given, see :attr:`EvaluationMethod.label_by_budget`)
@@ -259,31 +318,27 @@ def calibrate_method(
     :param samples_per_k: Latency samples per K
     :param penalty: p of eq. 13
     :param safety_margin: ``None`` (default): measured spread; a number >= 0: a fixed margin instead
-    :param seed: Seed of the rollouts' first reset
-    :param num_states: Number of distinct env states
+    :param seed: Seed of the calibration episodes' first reset
     :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``)
-    :param states: Calibration states to use instead of rolling out (e.g. shared by several devices)
+    :param states: Fixed calibration states to time every K on instead of the method's episodes
     """
     with method.using():
-        runtime_device = bool(getattr(device, "runs_runtime", False))
-        on_runtime = isinstance(method, Method) and runtime_device
-        if on_runtime:  # export on the states the policy visits
-            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_masks
+        if getattr(device, "runs_runtime", False):  # export on the states the policy visits
+            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime
 
             export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
-            runtime = policy_runtime(method.policy, getattr(device, "threads", 1), states=export_states)
-        if states is None:
-            states = rollout_states(method.policy, env, num_states, seed)
-        if on_runtime:  # sessions for every calibration pass before any is timed, as a deployment builds them at load
-            prepare_masks(method.policy, runtime, states)
-        factories = [method.pass_factory(state, device) for state in states]
-        if runtime_device and not on_runtime:  # a baseline: its runtime exported on these states, every session built
-            from sb3_modec.evaluation.runtime_pass import prepare_baseline_runtime
-
-            prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states)
+            prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
+            prepare_runtime(method.policy, getattr(device, "threads", 1), export_states)
+        episodes = CalibrationEpisodes(method, device, env, seed) if states is None else None
         samples = collect_latency_samples(
-            device, factories, range(1, method.total_modules + 1), samples_per_k, label_by_budget=method.label_by_budget
+            device,
+            [method.pass_factory(state, device) for state in states] if episodes is None else episodes.first(),
+            range(1, method.total_modules + 1),
+            samples_per_k,
+            label_by_budget=method.label_by_budget,
+            next_input=None if episodes is None else episodes.next_input,
         )
+        num_states = len({state_key(state) for state in states[:samples_per_k]}) if episodes is None else episodes.num_states
     adapter, targets = fit_percentile_adapter(
         samples, method.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label
     )
@@ -294,6 +349,6 @@ def calibrate_method(
         adapter=adapter,
         safety_margin=targets.safety_margin,
         margin_derived=targets.derived,
-        num_states=len(states),
+        num_states=num_states,
         quantile=quantile,
     )

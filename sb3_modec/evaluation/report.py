@@ -168,8 +168,8 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
     )
     lines += [
         f"Env `{settings.get('env_id')}`, {settings.get('episodes')} episodes per cell (seed {settings.get('seed')}). "
-        f"Device adapters fitted on {settings.get('samples_per_k')} latency samples per K over "
-        f"{settings.get('num_states', 1)} env states, on a high latency percentile with penalty "
+        f"Device adapters fitted on {settings.get('samples_per_k')} latency samples per K, taken in the method's own "
+        "episodes (each step times one K, round-robin, and applies its action), on a high latency percentile with penalty "
         f"p = {settings.get('penalty')} (eq. 13) and {margin_text}.{online_text} A step over its budget is a "
         "violation: the previous action is applied (the zero action at an episode's first step). A moving budget "
         "('walk ...', 'schedule ...') changes at every step and each step is held to its own. "

@@ -52,23 +52,6 @@ def random_pool(runtime, k: int) -> list[np.ndarray]:
     return pools[k]
 
 
-def prepare_masks(policy: MoDeCPolicy, runtime, states: Sequence[dict[str, np.ndarray]]) -> int:
-    """
-    Build the sessions of the masks the policy's selector picks on ``states`` at every K (pi_ms's top-K; the random
-    selector's pools), so that no session is built between the timed passes of a calibration.
-
-    :return: the number of sessions built
-    """
-    built = 0
-    for k in range(1, policy.total_modules + 1):
-        if policy.selector == "random":
-            random_pool(runtime, k)
-        elif policy.selector == "ms":
-            masks = [runtime.select(state["observation"], state["task"], k) for state in states]
-            built += runtime.prepare(masks, skip_missing=True)
-    return built
-
-
 def policy_runtime(
     policy: Union[MoDeCPolicy, BaselinePolicy], threads: int = 1, states: Optional[Sequence[dict[str, np.ndarray]]] = None
 ):  # -> sb3_modec.runtime.StepRuntime

@@ -15,6 +15,11 @@ DEFAULT_NUM_STATES = 32
 MIN_EPISODES = 4
 
 
+def state_key(state: dict[str, np.ndarray]) -> bytes:
+    """The bytes of a Dict observation's state and task: equal for equal states, whatever its budget entry."""
+    return b"".join(np.ascontiguousarray(state[name]).tobytes() for name in ("observation", "task"))
+
+
 def rollout_states(
     policy: MoDeCPolicy, env: BudgetWrapper, num_states: int = DEFAULT_NUM_STATES, seed: int = 0
 ) -> list[dict[str, np.ndarray]]:
@@ -53,7 +58,7 @@ def rollout_states(
                 trajectory.append(obs)
         for index in np.unique(np.linspace(0, len(trajectory) - 1, per_episode).round().astype(int)):
             state = trajectory[index]
-            key = b"".join(np.ascontiguousarray(state[name]).tobytes() for name in ("observation", "task"))
+            key = state_key(state)
             if key not in seen:
                 seen.add(key)
                 states.append(state)
