@@ -139,13 +139,23 @@ def schedule_rate(medians: dict[str, float], schedule: dict[str, int], joint: st
 
 
 def train_speed(
-    env_id: str, steps: int, repeats: int, seed: int, phases: list[str], ims_train_freq: int, **kwargs: Any
+    env_id: str,
+    steps: int,
+    repeats: int,
+    seed: int,
+    phases: list[str],
+    ims_train_freq: int,
+    rg_batch_size: int | None = None,
+    **kwargs: Any,
 ) -> dict[str, Any]:
     """Median training steps/s of MoDeC (per phase) and SAC on the wrapped env, plus the actors' multiply-adds."""
     common = dict(batch_size=256, learning_starts=256, buffer_size=100_000, seed=seed, verbose=0, device="cpu")
     variants = {f"MoDeC {phase}": PHASES[phase] for phase in phases}
     if "joint" in phases and ims_train_freq > 1:
         variants[f"MoDeC joint f{ims_train_freq}"] = dict(PHASES["joint"], ims_train_freq=ims_train_freq)
+    if "joint" in phases and rg_batch_size is not None:
+        name = f"MoDeC joint f{ims_train_freq}-rg{rg_batch_size}"
+        variants[name] = dict(PHASES["joint"], ims_train_freq=ims_train_freq, rg_batch_size=rg_batch_size)
     models: dict[str, Any] = {
         name: MoDeC("MultiInputPolicy", make_modec_env(env_id, **kwargs), **arguments, **common)
         for name, arguments in variants.items()
@@ -287,7 +297,8 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
             "steps, from the N states acted on since its last update). 'schedule': the whole pretrain / joint / distill",
             "schedule of the env's zoo entry ("
             + "; ".join(f"{ENVS[name][0]} {result['schedule']}" for name, result in trained.items())
-            + "), from the per-phase medians; 'schedule fN' with the joint phase at `ims_train_freq=N`.",
+            + "), from the per-phase medians; 'schedule fN' with the joint phase at `ims_train_freq=N`. 'fN-rgB': also",
+            "L_RG on minibatches of B picks (`rg_batch_size=B`; pi_ims's updates keep `ims_batch_size`).",
         ]
     lines += [
         "",
@@ -327,6 +338,9 @@ def main() -> None:
     parser.add_argument(
         "--ims-train-freq", type=int, default=4, help="also time the joint phase with this ims_train_freq (1: skip)"
     )
+    parser.add_argument(
+        "--rg-batch-size", type=int, default=None, help="also time that joint phase with L_RG on this minibatch size"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-train", action="store_true", help="only measure the raw envs")
@@ -340,7 +354,14 @@ def main() -> None:
     if not args.no_train:
         for name in args.envs:
             trained[name] = train_speed(
-                ENVS[name][0], args.train_steps, args.repeats, args.seed, args.phases, args.ims_train_freq, **ENVS[name][2]
+                ENVS[name][0],
+                args.train_steps,
+                args.repeats,
+                args.seed,
+                args.phases,
+                args.ims_train_freq,
+                args.rg_batch_size,
+                **ENVS[name][2],
             )
     write_report(args, raw, trained, time.perf_counter() - start)
 

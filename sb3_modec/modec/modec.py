@@ -53,6 +53,10 @@ class MoDeC(MultiTaskSAC):
         the same env steps (measured in docs/results/throughput.md and docs/results/selector_quality_ims_train_freq4.md)
     :param ims_buffer_size: Picks kept in D_ims
     :param ims_batch_size: Minibatch size of pi_ims's updates and of L_RG
+    :param rg_batch_size: Minibatch size of L_RG (eq. 9) alone, if not ``ims_batch_size`` (``None``, default). The
+        paper gives neither; L_RG's forward and backward pass through the per-sample-mask actor is most of what the
+        joint phase adds to a SAC step, and a smaller batch only samples its expectation more coarsely (measured in
+        docs/results/throughput.md and docs/results/selector_quality.md before any zoo entry uses it)
     :param rg_weight: Weight of L_RG (eq. 9) in the joint phase's actor loss
     :param kd_weight: Weight of L_KD (eq. 12) in pi_ms's loss (0, with ``ms_rl_weight > 0``, gives the paper's
         MoDeC-O ablation)
@@ -86,6 +90,7 @@ class MoDeC(MultiTaskSAC):
         ims_train_freq: int = 1,
         ims_buffer_size: int = 16_384,
         ims_batch_size: int = 128,
+        rg_batch_size: int | None = None,
         rg_weight: float = 1.0,
         kd_weight: float = 1.0,
         ms_rl_weight: float = 0.0,
@@ -103,6 +108,8 @@ class MoDeC(MultiTaskSAC):
             )
         if kd_weight < 0 or ms_rl_weight < 0 or kd_weight + ms_rl_weight == 0:
             raise ValueError(f"kd_weight and ms_rl_weight must be >= 0 and not both 0, got {kd_weight}, {ms_rl_weight}")
+        if rg_batch_size is not None and rg_batch_size < 1:
+            raise ValueError(f"rg_batch_size must be >= 1 or None (ims_batch_size), got {rg_batch_size}")
         if ims_samples_per_state < 2:
             raise ValueError(f"ims_samples_per_state must be >= 2 (leave-one-out baseline), got {ims_samples_per_state}")
         self.pretrain_steps = pretrain_steps
@@ -118,6 +125,7 @@ class MoDeC(MultiTaskSAC):
         self.ims_train_freq = ims_train_freq
         self.ims_buffer_size = ims_buffer_size
         self.ims_batch_size = ims_batch_size
+        self.rg_batch_size = rg_batch_size
         self.rg_weight = rg_weight
         self.kd_weight = kd_weight
         self.ms_rl_weight = ms_rl_weight
@@ -252,6 +260,6 @@ class MoDeC(MultiTaskSAC):
 
         bar-pi_base's action is the one stored with each pick (see :class:`SelectionBuffer`).
         """
-        batch = self.selection_buffer.sample(self.ims_batch_size)
+        batch = self.selection_buffer.sample(self.ims_batch_size if self.rg_batch_size is None else self.rg_batch_size)
         obs = {"observation": batch["observation"], "task": batch["task"]}
         return (batch["target"] - self.actor.deterministic_action(obs, batch["prefix"])).norm(dim=-1).mean()  # eq. 9
