@@ -27,7 +27,7 @@ from rl_zoo3.utils import StoreDict
 
 from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.devices import Device, load_device
-from sb3_modec.devices.calibration import save_latency_samples
+from sb3_modec.devices.calibration import DEFAULT_MEASURED_SECONDS, save_latency_samples
 from sb3_modec.evaluation.constrained import DEFAULT_NUM_BUDGETS, ON_INFEASIBLE_CELLS, evaluate_constrained
 from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
@@ -173,6 +173,7 @@ def evaluate(args: argparse.Namespace) -> None:
         moving_budgets=[spec.strip() for spec in (args.moving_budgets or "").split(";") if spec.strip()],
         reference=args.reference,
         env_kwargs=args.env_kwargs,
+        calibration_seconds=args.calibration_seconds,
     )
     paths = write_report(results, args.output, command=args.command_line)
     print(markdown_table(results))
@@ -195,6 +196,7 @@ def calibrate(args: argparse.Namespace) -> None:
         args.safety_margin,
         args.seed,
         quantile=args.quantile,
+        min_seconds=args.calibration_seconds,
     )
     calibration.adapter.save(args.output)
     print(f"{device.description}\n{calibration.adapter}\nDevice adapter written to {args.output}")
@@ -287,6 +289,13 @@ def add_calibration_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="fixed headroom, a fraction of the latency (default: measured from the device's latency spread)",
+    )
+    parser.add_argument(
+        "--calibration-seconds",
+        type=float,
+        default=None,
+        help=f"least time a measured device's calibration samples (default: {DEFAULT_MEASURED_SECONDS:g} s; "
+        "simulated devices take --samples-per-k rounds)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (host timings depend on it)")

@@ -86,7 +86,9 @@ def d2nn_dir(tmp_path_factory):
 @pytest.mark.parametrize("name", ["DS-Net", "RL-AA"])
 def test_one_model_baseline_evaluates_on_simulated_and_host(one_model_baselines, name):
     method = BaselineMethod(name, one_model_baselines[name].policy)
-    results = evaluate_constrained([method], ["orin", "host"], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
+    results = evaluate_constrained(
+        [method], ["orin", "host"], ENV_ID, n_episodes=1, num_budgets=2, calibration_seconds=0, **SMALL
+    )
     assert {cell.device for cell in results.cells} == {"orin (simulated)", "host"}
     for cell in results.cells:
         assert cell.episodes is not None and cell.steps > 0 and cell.mean_flops > 0
@@ -235,7 +237,7 @@ def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baseli
             assert step.cost == eager.cost and device.latency_ms(step.cost, step) > 0
             eager()
             np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
-    results = evaluate_constrained([method], [device], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
+    results = evaluate_constrained([method], [device], ENV_ID, n_episodes=1, num_budgets=2, calibration_seconds=0, **SMALL)
     assert {cell.device for cell in results.cells} == {"host-onnx"}
     assert all(cell.steps > 0 and cell.mean_flops > 0 for cell in results.cells)
     assert all(sorted({k for k, _ in c.samples}) == list(range(1, 17)) for c in results.calibrations)
@@ -248,7 +250,7 @@ def test_baseline_runtime_step_chooses_its_k_before_the_timed_call(one_model_bas
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
     method, device = BaselineMethod("RL-AA", one_model_baselines["RL-AA"].policy), load_device("host:onnx")
-    adapter = calibrate_method(method, device, env(), samples_per_k=2).adapter
+    adapter = calibrate_method(method, device, env(), samples_per_k=2, min_seconds=0).adapter
     budget = float(adapter.latency_range_ms[1])
     expected = adapter.predict_k(np.float32(budget), on_infeasible="min_k")
     lookups = count_lookups(adapter)
@@ -290,6 +292,8 @@ def test_per_condition_directory_evaluates_on_the_deployment_runtime(name, d2nn_
     calibrations = calibrate_conditions(method, device, env(), **SMALL)
     assert [c.target_budget for c in calibrations] == [8, 16] and all(c.latency_target_ms > 0 for c in calibrations)
     ds_net = BaselineMethod("DS-Net", one_model_baselines["DS-Net"].policy)  # gives the cells' budgets
-    results = evaluate_constrained([method, ds_net], [device], ENV_ID, n_episodes=1, num_budgets=2, **SMALL)
+    results = evaluate_constrained(
+        [method, ds_net], [device], ENV_ID, n_episodes=1, num_budgets=2, calibration_seconds=0, **SMALL
+    )
     cells = [cell for cell in results.cells if cell.method == name]
     assert len(cells) == 2 and all(cell.note == "no model" or cell.steps > 0 for cell in cells)

@@ -123,3 +123,41 @@ def test_rollout_states_are_distinct_and_reproducible(model):
     assert len({s["observation"].tobytes() for s in states}) == 40
     assert all(np.array_equal(a["observation"], b["observation"]) for a, b in zip(states, again, strict=True))
     assert len({int(np.argmax(s["task"])) for s in states}) == 4  # the episodes cover every task of the toy env
+
+
+def test_per_k_targets_where_every_k_has_enough_samples():
+    """With enough samples for each K's own 99th-percentile bound, each K gets its own target: a K whose masks vary
+    (K = 2 half the time twice as slow, as when some states' masks run the routing) no longer widens the others'."""
+    rng = np.random.default_rng(0)
+
+    def samples(per_k: int) -> list[tuple[int, float]]:
+        drawn = []
+        for k in range(1, 17):
+            base = (1.0 + 0.05 * k) * np.exp(0.02 * rng.standard_normal(per_k))
+            if k == 2:
+                base = base * np.where(np.arange(per_k) % 2 == 0, 1.0, 2.0)
+            drawn += [(k, float(latency)) for latency in base]
+        return drawn
+
+    many, few = latency_targets(samples(300)), latency_targets(samples(32))
+    assert many.model == "per-K" and few.model in ("multiplicative", "additive")
+    by_k = {k: [latency for k_, latency in samples(300) if k_ == k] for k in (1, 2)}
+    assert many.targets_ms[1] < 1.2 * many.medians_ms[1] < few.targets_ms[1]  # the pooled spread carries K = 2's modes
+    assert many.targets_ms[2] >= 0.99 * np.quantile(by_k[2], 0.99)  # K = 2's own tail is covered
+
+
+def test_measured_devices_calibrate_for_a_least_time(model, monkeypatch):
+    """A measured (not simulated) device samples whole rounds until DEFAULT_MEASURED_SECONDS have passed; a simulated
+    one takes samples_per_k rounds."""
+    from sb3_modec.evaluation import methods
+
+    monkeypatch.setattr(methods, "DEFAULT_MEASURED_SECONDS", 0.5)
+    measured, simulated = JitterDevice(), JitterDevice()
+    measured.simulated = False
+    method = Method("MoDeC", model.policy, "ms")
+    slow = calibrate_method(method, measured, make_modec_env(ENV_ID), samples_per_k=2)
+    quick = calibrate_method(method, simulated, make_modec_env(ENV_ID), samples_per_k=2)
+    assert len(quick.samples) == 2 * 16 and len(slow.samples) > 4 * 16 and len(slow.samples) % 16 == 0
+    assert [k for k, _ in slow.samples] == list(range(1, 17)) * (len(slow.samples) // 16)
+    with pytest.raises(ValueError, match="min_seconds"):
+        calibrate_method(method, measured, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=-1.0)

@@ -300,7 +300,9 @@ def test_host_onnx_device_times_the_runtime_pass(model):
                 np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
     runtime = policy_runtime(model.policy)
     assert runtime is policy_runtime(model.policy)  # exported once per policy
-    calibration = calibrate_method(Method("MoDeC", model.policy, "ms"), device, make_modec_env(ENV_ID), samples_per_k=1)
+    calibration = calibrate_method(
+        Method("MoDeC", model.policy, "ms"), device, make_modec_env(ENV_ID), samples_per_k=1, min_seconds=0
+    )
     assert calibration.device == "host-onnx" and len(calibration.samples) >= 16
 
 

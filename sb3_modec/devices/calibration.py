@@ -20,6 +20,11 @@ adapter keeps the violation rate of a step near ``1 - quantile``:
    gives the tighter curve, and under it the pooled bound covers every K alike. (A per-K minimum of the two would
    under-cover the slowest K under multiplicative jitter, whose excesses exceed the pooled ones.) The headroom
    ``c_K / m_K - 1`` is the safety margin, measured on the device rather than set by hand.
+
+   **Per K**, where every K has enough samples to bound its own ``quantile``-quantile (230 for the defaults: a
+   measured device's calibration, which samples for :data:`DEFAULT_MEASURED_SECONDS`), ``c_K`` is that bound
+   instead: a K's latency also varies with the masks pi_ms picks (K = 2 runs all of the routing for some states and
+   none of it for others), and a pooled spread lets the K with the most varied masks widen every other K's target.
 4. **eq. 13**: pi_da is fitted with L_DA (:func:`~sb3_modec.devices.adapter.device_adaptation_loss`) on the
    (K, c_K) pairs. With one target per K the asymmetric penalty decides what a monotone pi_da does where the
    targets are not monotone in K (a pass that is faster at K = 16 than at K = 12): over-predicting K costs ``1 - p``
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import math
 import platform
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +56,9 @@ DEFAULT_WARMUP = 2
 DEFAULT_QUANTILE = 0.99
 #: Confidence of the upper bound of that percentile (:func:`spread_factor`)
 DEFAULT_CONFIDENCE = 0.9
+#: Seconds a measured device's calibration samples for at least (``min_seconds`` of :func:`collect_latency_samples`):
+#: long enough to span several of the host's slow and fast stretches (docs/results/host_stability.md)
+DEFAULT_MEASURED_SECONDS = 30.0
 
 PassFactory = Callable[[int], tuple[PassCost, Callable[[], object]]]
 
@@ -62,6 +71,7 @@ def collect_latency_samples(
     warmup: int = DEFAULT_WARMUP,
     label_by_budget: bool = False,
     next_input: Optional[Callable[[object], PassFactory]] = None,
+    min_seconds: float = 0.0,
 ) -> list[tuple[int, float]]:
     """
     Measure (or model, or replay) the latency of passes with each number of modules K, over several inputs.
@@ -79,6 +89,11 @@ def collect_latency_samples(
     each timed pass ``next_input(the pass)`` gives the next input's (untimed), so that sample ``i`` is timed on the
     input the previous ``i`` passes led to. The warmup runs on the first input.
 
+    With ``min_seconds``, rounds go on past ``samples_per_k`` until that much wall-clock time has passed (whole
+    rounds: every K keeps the same number of samples), so that the samples of a measured device span its slow and
+    fast stretches: this VM's speed halves for seconds at a time (docs/results/host_stability.md), and samples taken
+    within one stretch describe that stretch only.
+
     :param device: the device
     :param pass_factory: ``pass_factory(k)`` gives the cost of a pass with ``k`` active modules and a closure running
         it; or a sequence of such factories, one per input
@@ -90,6 +105,7 @@ def collect_latency_samples(
         was given instead of checking that the pass's ``k`` equals it
     :param next_input: ``next_input(run_pass)``, called after each timed pass: the factory of the next input
         (``None``: the inputs are the given factories)
+    :param min_seconds: Keep sampling (whole rounds) until this many seconds have passed since the first sample
     :return: (K, latency_ms) pairs, in the order they were taken
     """
     factories = [pass_factory] if callable(pass_factory) else list(pass_factory)
@@ -103,6 +119,8 @@ def collect_latency_samples(
         raise ValueError(f"samples_per_k must be >= 1, got {samples_per_k}")
     if warmup < 0:
         raise ValueError(f"warmup must be >= 0, got {warmup}")
+    if not min_seconds >= 0:
+        raise ValueError(f"min_seconds must be >= 0, got {min_seconds}")
     if next_input is not None and len(factories) != 1:
         raise ValueError(f"with next_input, give the first input's factory alone, got {len(factories)} factories")
     used = factories[:samples_per_k]  # inputs that round-robin reaches
@@ -117,7 +135,8 @@ def collect_latency_samples(
         for i in range(warmup):
             device.latency_ms(*build(used[i % len(used)], k))
     samples, current = [], used[0]
-    for r in range(samples_per_k):
+    start, r = time.perf_counter(), 0
+    while r < samples_per_k or time.perf_counter() - start < min_seconds:
         for k in ks:
             # built right before it is timed, as an episode builds each step's pass (its selection and bookkeeping
             # run untimed in between): a pass timed again and again in a tight loop runs on warmer caches
@@ -125,6 +144,7 @@ def collect_latency_samples(
             samples.append((k, device.latency_ms(cost, run_pass)))
             if next_input is not None:
                 current = next_input(run_pass)
+        r += 1
     return samples
 
 
@@ -163,6 +183,7 @@ class LatencyTargets:
     :param quantile: the latency percentile targeted
     :param derived: whether the spread was measured (``True``) or given as a fixed safety margin
     :param excess_ms: d, the bound of the pooled ``latency - median`` excesses' quantile (``None``: not used)
+    :param per_k_ms: K -> the bound of its own samples' quantile, where every K has enough samples (``None``: pooled)
     """
 
     medians_ms: dict[int, float]
@@ -170,10 +191,14 @@ class LatencyTargets:
     quantile: float
     derived: bool
     excess_ms: Optional[float] = None
+    per_k_ms: Optional[dict[int, float]] = None
 
     @property
     def model(self) -> str:
-        """``"multiplicative"`` (targets ``s * m_K``) or ``"additive"`` (``m_K + d``): the one lower in total."""
+        """``"per-K"`` (each K's own bound), else ``"multiplicative"`` (``s * m_K``) or ``"additive"`` (``m_K + d``),
+        the one lower in total."""
+        if self.per_k_ms is not None:
+            return "per-K"
         if self.excess_ms is None:
             return "multiplicative"
         medians = list(self.medians_ms.values())
@@ -183,6 +208,8 @@ class LatencyTargets:
     @property
     def targets_ms(self) -> dict[int, float]:
         """K -> the budget it needs under :attr:`model`."""
+        if self.per_k_ms is not None:
+            return dict(self.per_k_ms)
         if self.model == "additive":
             return {k: median + self.excess_ms for k, median in self.medians_ms.items()}  # type: ignore[operator]
         return {k: self.spread * median for k, median in self.medians_ms.items()}
@@ -276,7 +303,14 @@ def latency_targets(
     if safety_margin is not None:
         return LatencyTargets(medians, 1.0 + float(safety_margin), quantile, derived=False)
     spread, excess = spread_factor(samples, quantile, confidence), excess_bound(samples, quantile, confidence)
-    return LatencyTargets(medians, spread, quantile, derived=True, excess_ms=excess)
+    per_k: Optional[dict[int, float]] = {}
+    for k, latencies in samples_by_k(samples).items():
+        rank = quantile_bound_rank(len(latencies), quantile, confidence)
+        if rank is None:  # too few samples of this K for its own bound: every K takes the pooled one
+            per_k = None
+            break
+        per_k[k] = float(np.sort(latencies)[rank - 1])  # type: ignore[index]
+    return LatencyTargets(medians, spread, quantile, derived=True, excess_ms=excess, per_k_ms=per_k)
 
 
 def fit_percentile_adapter(

@@ -293,7 +293,8 @@ def plan_device(
         for method in methods
         if method.adaptive
     }
-    condition_kwargs = {key: value for key, value in calibration_kwargs.items() if key != "penalty"}  # no adapter fitted
+    # per-condition models fit no adapter (no penalty) and take samples_per_k rounds
+    condition_kwargs = {key: value for key, value in calibration_kwargs.items() if key not in ("penalty", "min_seconds")}
     conditions = {
         method.name: calibrate_conditions(method, device, envs[method.name], num_states=num_states, **condition_kwargs)
         for method in methods
@@ -363,6 +364,7 @@ def evaluate_constrained(
     moving_budgets: Sequence[Union[str, MovingBudget]] = (),
     reference: Optional[str] = None,
     check_feasible: bool = True,
+    calibration_seconds: Optional[float] = None,
 ) -> ConstrainedResults:
     """
     Constrained evaluation of several methods on several devices (see the module docstring for the protocol).
@@ -400,6 +402,9 @@ def evaluate_constrained(
         slowest calibration sample of any
     :param check_feasible: Raise a ``ValueError`` for a budget no method can meet (with ``on_infeasible="skip"``);
         ``False``: report its cells as infeasible (budgets fixed from another model's calibration, e.g. another seed)
+    :param calibration_seconds: Least time each adaptive method's calibration samples on a measured device
+        (``None``: :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS`; simulated devices take
+        ``samples_per_k`` rounds)
     """
     names = [method.name for method in methods]
     check_settings(names, len(devices), n_episodes, quantile, on_infeasible)
@@ -417,7 +422,12 @@ def evaluate_constrained(
     if online_kwargs is not None:
         OnlineDeviceAdapter.check_settings(**online_kwargs)
     calibration_kwargs = dict(
-        samples_per_k=samples_per_k, penalty=penalty, quantile=quantile, safety_margin=safety_margin, seed=seed
+        samples_per_k=samples_per_k,
+        penalty=penalty,
+        quantile=quantile,
+        safety_margin=safety_margin,
+        seed=seed,
+        min_seconds=calibration_seconds,
     )
     plans = [
         plan_device(

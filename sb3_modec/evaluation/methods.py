@@ -24,7 +24,12 @@ from gymnasium import spaces
 from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
-from sb3_modec.devices.calibration import PassFactory, collect_latency_samples, fit_percentile_adapter
+from sb3_modec.devices.calibration import (
+    DEFAULT_MEASURED_SECONDS,
+    PassFactory,
+    collect_latency_samples,
+    fit_percentile_adapter,
+)
 from sb3_modec.evaluation.results import Calibration
 from sb3_modec.evaluation.states import rollout_states, state_key
 from sb3_modec.modec.policies import MoDeCPolicy
@@ -285,6 +290,7 @@ def calibrate_method(
     seed: int = 0,
     quantile: float = EVAL_QUANTILE,
     states: Optional[Sequence[dict[str, np.ndarray]]] = None,
+    min_seconds: Optional[float] = None,
 ) -> Calibration:
     """
     Fit the method's device adapter on the device from passes on many env states, on a high latency percentile.
@@ -300,9 +306,12 @@ def calibrate_method(
          fixed states) ran on warmer caches and its samples sat below the evaluation's steps at the same K, a gap
          the targets of the fastest-fitting K had no headroom for.
 
-       ``N x samples_per_k`` steps in all: each K is timed on ``samples_per_k`` states of different steps (distinct
-       unless the env repeats a state). With ``states`` given, each K is timed on those instead (round ``r`` on state
-       ``r mod len(states)``), with no env step in between.
+       ``N x samples_per_k`` steps at least: each K is timed on ``samples_per_k`` states of different steps
+       (distinct unless the env repeats a state). On a measured device (not ``simulated``: the host) the rounds go
+       on for :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS` by default, so that the samples span
+       the device's slow and fast stretches, and every K then has enough samples for its own percentile target.
+       With ``states`` given, each K is timed on those instead (round ``r`` on state ``r mod len(states)``), with no
+       env step in between.
     2. Fit: :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`: per-K medians and the spread measured on
        the device (the ``quantile`` of the pooled deviations from the medians, upper-bounded at 90% confidence),
        then L_DA (eq. 13) on those targets.
@@ -321,7 +330,11 @@ def calibrate_method(
     :param seed: Seed of the calibration episodes' first reset
     :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``)
     :param states: Fixed calibration states to time every K on instead of the method's episodes
+    :param min_seconds: Sample for at least this many seconds (``None``: the default above; 0: ``samples_per_k``
+        rounds only)
     """
+    if min_seconds is None:
+        min_seconds = 0.0 if device.simulated else DEFAULT_MEASURED_SECONDS
     with method.using():
         if getattr(device, "runs_runtime", False):  # export on the states the policy visits
             from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime
@@ -337,6 +350,7 @@ def calibrate_method(
             samples_per_k,
             label_by_budget=method.label_by_budget,
             next_input=None if episodes is None else episodes.next_input,
+            min_seconds=min_seconds,
         )
         num_states = len({state_key(state) for state in states[:samples_per_k]}) if episodes is None else episodes.num_states
     adapter, targets = fit_percentile_adapter(
