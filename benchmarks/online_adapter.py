@@ -5,8 +5,8 @@ Usage::
     python benchmarks/online_adapter.py --model PATH.zip [--devices host,orin] [--slowdowns 1.25,2] [--episodes 40]
     python benchmarks/online_adapter.py --untrained-width 1024 --devices host,nano  # a net whose latency follows K
 
-For each device: MoDeC (pi_ms) is calibrated once on the undisturbed device (``calibrate_method``: 32 env states,
-99th-percentile targets, margin measured from the spread), then every derived budget runs two cells: the static
+For each device: MoDeC (pi_ms) is calibrated once on the undisturbed device (``calibrate_method``'s defaults:
+in its own episodes, 99th-percentile targets), then every derived budget runs two cells: the static
 adapter, and an ``OnlineDeviceAdapter`` started from the same calibration. From step ``--slow-from`` of each cell the
 device's latency is multiplied by the slowdown (``SlowedDevice``: the inner device still times or models the pass,
 its latency is scaled, as another process on the core or a throttled clock would). Per-step violations are
@@ -155,8 +155,9 @@ def main() -> None:
         f"{os.getloadavg()[0]:.1f} at the end. Beside it: {args.beside or 'not stated (--beside)'}.",
         "",
         f"{model_text} (MoDeC, pi_ms), env `{ENV_ID}`, {args.episodes} episodes per cell, seed {args.seed}. "
-        "Each device is calibrated once, undisturbed (32 env states, 32 samples per K, the 99th-percentile targets "
-        "and the safety margin measured from its spread, see `sb3_modec/devices/calibration.py`). Then each budget "
+        "Each device is calibrated once, undisturbed (`calibrate_method`'s defaults: in the method's own episodes, "
+        "32 samples per K on a simulated device and at least 30 s of samples on a measured one, 99th-percentile "
+        "targets, see `sb3_modec/devices/calibration.py`). Then each budget "
         "runs a cell with the static adapter and one with an online adapter started from the same calibration "
         f"(window {args.window} steps, refit every {args.refit_every}). From step {args.slow_from} of each cell the "
         "device's latency is multiplied by the slowdown. Violation rates are per step, against the budget, "
