@@ -34,23 +34,13 @@ from sb3_modec.devices.calibration import collect_latency_samples
 from sb3_modec.evaluation.constrained import run_cell
 from sb3_modec.evaluation.methods import CalibrationEpisodes, Method, calibrate_method
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from benchmarks.online_adapter import SlowedDevice  # noqa: E402  (its log of every timed pass; factor 1: no slowdown)
+
 ENV_ID = "sb3_modec/ToyReach-v0"
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "calibration_gap.md"
 WAYS = ("calibration", "calibration + lookup", "cell")
-
-
-class TimingDevice:
-    """Wraps a device and keeps the latency of every pass it times (the evaluation and calibration call it)."""
-
-    def __init__(self, device) -> None:
-        self.device, self.latencies = device, []
-        self.name, self.simulated, self.runs_runtime = device.name, device.simulated, getattr(device, "runs_runtime", False)
-        self.threads, self.label, self.description = getattr(device, "threads", 1), device.label, device.description
-
-    def latency_ms(self, cost, run_pass) -> float:
-        latency = self.device.latency_ms(cost, run_pass)
-        self.latencies.append(latency)
-        return latency
 
 
 class LookupEpisodes(CalibrationEpisodes):
@@ -79,7 +69,7 @@ def main() -> None:
     th.set_num_threads(1)
     start, load_start = time.time(), os.getloadavg()[0]
     model = MoDeC.load(args.model)
-    device = TimingDevice(load_device(args.device))
+    device = SlowedDevice(load_device(args.device), factor=1.0, slow_from=0)
     method = Method("MoDeC", model.policy, "ms")
     adapter = calibrate_method(method, device, make_modec_env(ENV_ID), samples_per_k=4, min_seconds=0).adapter
     budget = float(adapter.min_budget_ms) * 1.01
@@ -87,7 +77,7 @@ def main() -> None:
     medians: dict[str, list[float]] = {way: [] for way in WAYS}
     for block in range(args.blocks):
         for way in WAYS:
-            device.latencies = []
+            device.log = []
             env = make_modec_env(ENV_ID)
             if way == "cell":
                 run_cell(method, device, env, budget, args.episodes, seed=block, adapter=adapter)  # type: ignore[arg-type]
@@ -96,7 +86,7 @@ def main() -> None:
                     kwargs = dict(adapter=adapter, budget_ms=budget) if way != "calibration" else {}
                     episodes = (LookupEpisodes if kwargs else CalibrationEpisodes)(method, device, env, block, **kwargs)
                     collect_latency_samples(device, episodes.first(), [k], args.steps, 0, next_input=episodes.next_input)
-            medians[way].append(float(np.median(device.latencies)))
+            medians[way].append(float(np.median([latency for _, latency in device.log])))
         print(block, {way: round(values[-1], 4) for way, values in medians.items()}, flush=True)
     overall = {way: float(np.median(values)) for way, values in medians.items()}
     lines = [

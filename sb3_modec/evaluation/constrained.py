@@ -399,7 +399,7 @@ def evaluate_constrained(
         device's budget range, ``"walk:2-4"``, ``"schedule:0=2,50=4@100"``)
     :param reference: Name of the adaptive method whose calibration derives a device's budgets (default: the
         first adaptive method), or :data:`ALL_METHODS`: from the least any adaptive method needs (K = 1) to the
-        slowest calibration sample of any
+        largest calibrated latency of any
     :param check_feasible: Raise a ``ValueError`` for a budget no method can meet (with ``on_infeasible="skip"``);
         ``False``: report its cells as infeasible (budgets fixed from another model's calibration, e.g. another seed)
     :param calibration_seconds: Least time each adaptive method's calibration samples on a measured device
