@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import platform
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -70,7 +70,6 @@ def collect_latency_samples(
     samples_per_k: int = DEFAULT_SAMPLES_PER_K,
     warmup: int = DEFAULT_WARMUP,
     label_by_budget: bool = False,
-    next_input: Optional[Callable[[object], PassFactory]] = None,
     min_seconds: float = 0.0,
 ) -> list[tuple[int, float]]:
     """
@@ -84,15 +83,9 @@ def collect_latency_samples(
     of biasing some of them. Round ``r`` times input ``r mod len(factories)`` for every K, so each K sees
     ``min(samples_per_k, len(factories))`` distinct inputs.
 
-    With ``next_input``, the inputs come from a process the passes act on (an env's episodes, see
-    :func:`sb3_modec.evaluation.methods.calibrate_method`): ``pass_factory`` is the first input's factory, and after
-    each timed pass ``next_input(the pass)`` gives the next input's (untimed), so that sample ``i`` is timed on the
-    input the previous ``i`` passes led to. The warmup runs on the first input.
-
-    With ``min_seconds``, rounds go on past ``samples_per_k`` until that much wall-clock time has passed (whole
-    rounds: every K keeps the same number of samples), so that the samples of a measured device span its slow and
-    fast stretches: this VM's speed halves for seconds at a time (docs/results/host_stability.md), and samples taken
-    within one stretch describe that stretch only.
+    With ``min_seconds``, rounds go on past ``samples_per_k`` (see :func:`sampling_rounds`). The evaluation's
+    calibration takes its samples in the method's own episodes instead
+    (:func:`sb3_modec.evaluation.steps.episode_latency_samples`).
 
     :param device: the device
     :param pass_factory: ``pass_factory(k)`` gives the cost of a pass with ``k`` active modules and a closure running
@@ -103,8 +96,6 @@ def collect_latency_samples(
     :param label_by_budget: ``ks`` are module budgets given to a method that may run a cheaper pass (a baseline's
         configuration whose ``PassCost.k`` is the smallest K covering it): label each sample by the budget it
         was given instead of checking that the pass's ``k`` equals it
-    :param next_input: ``next_input(run_pass)``, called after each timed pass: the factory of the next input
-        (``None``: the inputs are the given factories)
     :param min_seconds: Keep sampling (whole rounds) until this many seconds have passed since the first sample
     :return: (K, latency_ms) pairs, in the order they were taken
     """
@@ -115,14 +106,9 @@ def collect_latency_samples(
         raise ValueError("no numbers of modules (ks) to calibrate")
     if min(ks) < 1:
         raise ValueError(f"numbers of modules must be >= 1, got {sorted(ks)}")
-    if samples_per_k < 1:
-        raise ValueError(f"samples_per_k must be >= 1, got {samples_per_k}")
+    rounds = sampling_rounds(samples_per_k, min_seconds)  # checks both
     if warmup < 0:
         raise ValueError(f"warmup must be >= 0, got {warmup}")
-    if not min_seconds >= 0:
-        raise ValueError(f"min_seconds must be >= 0, got {min_seconds}")
-    if next_input is not None and len(factories) != 1:
-        raise ValueError(f"with next_input, give the first input's factory alone, got {len(factories)} factories")
     used = factories[:samples_per_k]  # inputs that round-robin reaches
 
     def build(factory: PassFactory, k: int) -> tuple[PassCost, Callable[[], object]]:
@@ -134,18 +120,90 @@ def collect_latency_samples(
     for k in ks:
         for i in range(warmup):
             device.latency_ms(*build(used[i % len(used)], k))
-    samples, current = [], used[0]
-    start, r = time.perf_counter(), 0
-    while r < samples_per_k or time.perf_counter() - start < min_seconds:
+    samples = []
+    for r in rounds:
         for k in ks:
             # built right before it is timed, as an episode builds each step's pass (its selection and bookkeeping
             # run untimed in between): a pass timed again and again in a tight loop runs on warmer caches
-            cost, run_pass = build(current if next_input is not None else used[r % len(used)], k)
+            cost, run_pass = build(used[r % len(used)], k)
             samples.append((k, device.latency_ms(cost, run_pass)))
-            if next_input is not None:
-                current = next_input(run_pass)
-        r += 1
     return samples
+
+
+def sampling_rounds(samples_per_k: int, min_seconds: float = 0.0) -> Iterator[int]:
+    """
+    Round numbers 0, 1, ... of a calibration: ``samples_per_k`` rounds at least, and more until ``min_seconds`` of
+    wall-clock time have passed since the first round began (whole rounds: every K keeps the same number of
+    samples), so that the samples of a measured device span its slow and fast stretches: this VM's speed halves
+    for seconds at a time (docs/results/host_stability.md), and samples taken within one stretch describe that
+    stretch only.
+
+    :param samples_per_k: Fewest rounds (samples per K), >= 1
+    :param min_seconds: Least sampling time, >= 0 (counted from the first round drawn)
+    """
+    if samples_per_k < 1:
+        raise ValueError(f"samples_per_k must be >= 1, got {samples_per_k}")
+    if not min_seconds >= 0:
+        raise ValueError(f"min_seconds must be >= 0, got {min_seconds}")
+
+    def rounds() -> Iterator[int]:
+        start, r = time.perf_counter(), 0
+        while r < samples_per_k or time.perf_counter() - start < min_seconds:
+            yield r
+            r += 1
+
+    return rounds()
+
+
+class RoundRobinAdapter(DeviceAdapter):
+    """
+    The adapter of a calibration taken in episodes: K = ``ks[0]``, ``ks[1]``, ... in turn, one per lookup, whatever
+    the budget, so that a calibration step runs the code of an evaluation step (the budget's lookup included) and
+    still times the K it is due to.
+
+    With ``lookup`` (a fitted adapter for the same N, e.g. one fitted on the calibration's warmup), each
+    :meth:`predict_k` and :meth:`below_minimum` first runs that adapter's own (its result discarded), so that the
+    work before a timed pass is a cell's: docs/results/calibration_gap.md measured a cell's steps slower than the
+    passes of a calibration that ran no lookup.
+
+    :param num_modules: N
+    :param ks: The Ks in the order they are given (repeated)
+    :param lookup: The adapter whose lookup each step runs first (``None``: none, e.g. during the warmup)
+    """
+
+    def __init__(self, num_modules: int, ks: Sequence[int], lookup: Optional[DeviceAdapter] = None) -> None:
+        super().__init__()
+        if len(ks) == 0 or min(ks) < 1 or max(ks) > num_modules:
+            raise ValueError(f"the Ks to give must lie in 1..{num_modules}, got {list(ks)}")
+        if lookup is not None and lookup.num_modules != num_modules:
+            raise ValueError(f"the lookup adapter is fitted for N={lookup.num_modules}, not {num_modules}")
+        self.num_modules, self.min_budget_ms = num_modules, 0.0
+        self.ks, self.lookup = [int(k) for k in ks], lookup
+        #: Lookups so far; the last one gave ``ks[(lookups - 1) % len(ks)]``
+        self.lookups = 0
+
+    @property
+    def last_k(self) -> int:
+        """The K the last :meth:`predict_k` gave."""
+        if self.lookups == 0:
+            raise RuntimeError("no K given yet")
+        return self.ks[(self.lookups - 1) % len(self.ks)]
+
+    def below_minimum(self, budget_ms: Union[float, Sequence[float], np.ndarray]) -> np.ndarray:
+        """No budget is below a minimum: every K is given in turn."""
+        if self.lookup is not None:
+            self.lookup.below_minimum(budget_ms)
+        return np.zeros(np.shape(budget_ms), dtype=bool)
+
+    def predict_k(
+        self, budget_ms: Union[float, Sequence[float], np.ndarray], on_infeasible: str = "raise"
+    ) -> Union[int, np.ndarray]:
+        """The next K in turn, for every budget given (a scalar budget gives an ``int``)."""
+        if self.lookup is not None:
+            self.lookup.predict_k(budget_ms, on_infeasible="min_k")
+        k = self.ks[self.lookups % len(self.ks)]
+        self.lookups += 1
+        return k if np.ndim(budget_ms) == 0 else np.full(np.shape(budget_ms), k, dtype=np.int64)
 
 
 def quantile_bound_rank(n: int, quantile: float, confidence: float) -> Optional[int]:
@@ -171,6 +229,23 @@ def quantile_bound_rank(n: int, quantile: float, confidence: float) -> Optional[
         if cumulative >= confidence:
             return j
     return None
+
+
+def bound_sample_count(quantile: float = DEFAULT_QUANTILE, confidence: float = DEFAULT_CONFIDENCE) -> int:
+    """
+    The fewest samples whose largest bounds the ``quantile``-quantile at ``confidence``
+    (:func:`quantile_bound_rank` is not ``None``): ``1 - quantile^n >= confidence``, 230 for the defaults. A K with
+    that many samples gets its own target in :func:`latency_targets`.
+
+    :param quantile: the quantile, in (0, 1)
+    :param confidence: the confidence, in (0, 1)
+    """
+    if not 0 < quantile < 1 or not 0 < confidence < 1:
+        raise ValueError(f"quantile and confidence must be in (0, 1), got {quantile} and {confidence}")
+    n = max(1, math.ceil(math.log1p(-confidence) / math.log(quantile)))
+    while quantile_bound_rank(n, quantile, confidence) is None:  # the closed form's rounding
+        n += 1
+    return n
 
 
 @dataclass(frozen=True)

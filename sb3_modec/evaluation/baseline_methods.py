@@ -186,16 +186,6 @@ class BaselineMethod:
         """One evaluation step's pass (:func:`make_baseline_pass`), K from the adapter set by :meth:`using`."""
         return make_baseline_pass(self._policy, obs, device, self.adapter, self.on_infeasible)
 
-    def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
-        """``factory(k)``: the pass on ``observation`` given module budget K = k and no time budget."""
-
-        def factory(k: int) -> tuple[PassCost, BaselinePass]:
-            budget = np.array([k, 0.0], dtype=np.float32)
-            step = make_baseline_pass(self._policy, {**observation, "budget": budget}, device)
-            return step.cost, step
-
-        return factory
-
 
 class PerConditionMethod:
     """

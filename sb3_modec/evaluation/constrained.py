@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 from typing import Any, Optional, Union
 
 import numpy as np
-from gymnasium import spaces
 from tqdm.auto import tqdm
 
 from sb3_modec.common.budgets import MovingBudget, parse_moving_budget
@@ -56,10 +55,10 @@ from sb3_modec.evaluation.methods import (
     EVAL_SAMPLES_PER_K,
     EvaluationMethod,
     calibrate_method,
-    env_action,
 )
 from sb3_modec.evaluation.results import NO_MODEL, Budget, Calibration, CellResult, ConstrainedResults
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES
+from sb3_modec.evaluation.steps import EpisodeSteps
 
 ON_INFEASIBLE_CELLS = ("skip", "min_k")
 DEFAULT_NUM_BUDGETS = 5
@@ -178,63 +177,33 @@ def _run_episodes(
     adapter: Optional[DeviceAdapter],
     progress: Optional[tqdm],
 ) -> CellResult:
-    """The episodes of :func:`run_cell`, with the method set on its policy."""
-    policy = method.policy
-    online = adapter if isinstance(adapter, OnlineDeviceAdapter) else None
-    infeasible_steps = 0
-    generic_steps: Optional[int] = None  # stays None unless the passes run on a deployment runtime
+    """The episodes of :func:`run_cell`, with the method set on its policy (steps: :class:`EpisodeSteps`)."""
     env.set_budget(module_budget=method.total_modules, time_budget_ms=budget_ms)
-    action_space = env.action_space
-    assert isinstance(action_space, spaces.Box)
-    zero_action = np.clip(np.zeros(action_space.shape, dtype=action_space.dtype), action_space.low, action_space.high)
-    successes, returns, flops, latencies, ks = [], [], [], [], []
-    violations = 0
-    obs, _ = env.reset(seed=seed)
+    steps = EpisodeSteps(method, device, env, adapter)
+    successes, returns, records = [], [], []
+    steps.reset(seed)
     for _ in range(n_episodes):
-        previous, done, episode_return, info = zero_action, False, 0.0, {}
-        while not done:
-            step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
-            infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
-            step = method.step_pass(obs, device)
-            runtime = getattr(step, "runtime", None)
-            misses_before = None if runtime is None else runtime.misses
-            latency = device.latency_ms(step.cost, step)
-            if misses_before is not None:
-                generic_steps = (generic_steps or 0) + int(runtime.misses > misses_before)
-            if step.action is None:
-                raise RuntimeError(f"device {device.label} did not run the pass")
-            if online is not None:
-                # the deployed step's own latency refits pi_da, at the K it was given (a baseline's pass may cost less)
-                online.observe(getattr(step, "k", step.cost.k), latency)
-            violated = infeasible or latency > step_budget
-            infeasible_steps += int(infeasible)
-            action = previous if violated else env_action(policy, step.action)
-            violations += int(violated)
-            flops.append(step.cost.flops)
-            latencies.append(latency)
-            ks.append(step.cost.k)
-            obs, reward, terminated, truncated, info = env.step(action)
-            previous = action
-            episode_return += float(reward)
-            done = terminated or truncated
-        successes.append(episode_success(info))
-        returns.append(episode_return)
-        obs, _ = env.reset()
+        while not steps.done:
+            records.append(steps.step())
+        successes.append(episode_success(steps.info))
+        returns.append(steps.episode_return)
+        steps.reset()
         if progress is not None:
             progress.update(1)
+    on_runtime = [record.generic for record in records if record.generic is not None]
     return CellResult(
         device=device.label,
         budget_ms=budget_ms,
         method=method.name,
         episodes=EpisodeStats(np.array(successes), np.array(returns)),
-        steps=len(ks),
-        violations=violations,
-        mean_flops=float(np.mean(flops)),
-        mean_latency_ms=float(np.mean(latencies)),
-        mean_k=float(np.mean(ks)),
-        feasible=infeasible_steps < len(ks),
-        online_adapter=online is not None,
-        generic_steps=generic_steps,
+        steps=len(records),
+        violations=sum(record.violated for record in records),
+        mean_flops=float(np.mean([record.flops for record in records])),
+        mean_latency_ms=float(np.mean([record.latency_ms for record in records])),
+        mean_k=float(np.mean([record.k for record in records])),
+        feasible=sum(record.infeasible for record in records) < len(records),
+        online_adapter=steps.online is not None,
+        generic_steps=sum(on_runtime) if on_runtime else None,  # None unless the passes ran on a deployment runtime
     )
 
 

@@ -25,31 +25,33 @@ from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.calibration import (
+    DEFAULT_CONFIDENCE,
     DEFAULT_MEASURED_SECONDS,
-    PassFactory,
-    collect_latency_samples,
+    bound_sample_count,
     fit_percentile_adapter,
 )
 from sb3_modec.evaluation.results import Calibration
-from sb3_modec.evaluation.states import rollout_states, state_key
+from sb3_modec.evaluation.states import rollout_states
+from sb3_modec.evaluation.steps import episode_latency_samples
 from sb3_modec.modec.policies import MoDeCPolicy
 
 #: Selectors whose network runs inside the timed pass (the others choose their mask for free, see ``pass_cost``)
 LEARNED_SELECTORS = ("ms", "ims")
 #: Method name of each selector, after the model's name
 METHOD_SUFFIXES = {"ms": "", "ims": "-I", "random": " (random modules)", "full": " (full net)"}
-#: The evaluation's calibration (see :func:`calibrate_method`): each K timed once on each of
-#: :data:`~sb3_modec.evaluation.states.DEFAULT_NUM_STATES` env states, i.e. 32 samples per K (512 for N = 16, enough
-#: to bound the 99th percentile of the pooled spread, see :func:`~sb3_modec.devices.calibration.spread_factor`).
-#: 64 per K was tried: its bound (the 6th largest of 1024 rather than the 3rd of 512) leaves less headroom over the
-#: true 99th percentile, and in the one ``make demo`` run with it the simulated boards' lowest cells were at 1.6-1.7%.
+#: The latency percentile the evaluation's adapters target: the paper's 1% violation rate. A higher one (0.995) was
+#: tried on the host at 32 samples per K: its bound is then the largest of 512 samples (the 2nd of 1024), and two
+#: spikes of 3 ms set a 5.7x safety margin (``--quantile`` sets another).
+EVAL_QUANTILE = 0.99
+#: The evaluation's calibration (see :func:`calibrate_method`) samples each K at least this often: enough for each
+#: K's own bound of :data:`EVAL_QUANTILE` (:func:`~sb3_modec.devices.calibration.bound_sample_count`, 230), so that
+#: every device, simulated ones included, gets per-K targets. With 32 per K (before) the simulated boards took the
+#: pooled spread, and the K whose masks vary most set every K's: K = 2 (masks with and without routing) made MoDeC's
+#: K = 1 need about twice its own latency, which left it out of the lowest budgets of the baselines' table
+#: (docs/results/baselines_toy.md). A measured device samples for a least time too, which gives more.
 #: p = -3 (eq. 13): the percentile targets already carry the tail, so the penalty only has to keep pi_da below
 #: targets that are not monotone in K.
-EVAL_SAMPLES_PER_K = 32
-#: The latency percentile the evaluation's adapters target: the paper's 1% violation rate. A higher one (0.995) was
-#: tried on the host: its bound is then the largest of 512 samples (the 2nd of 1024), and two spikes of 3 ms set a
-#: 5.7x safety margin (``--quantile`` sets another).
-EVAL_QUANTILE = 0.99
+EVAL_SAMPLES_PER_K = bound_sample_count(EVAL_QUANTILE, DEFAULT_CONFIDENCE)
 EVAL_PENALTY = -3.0
 
 
@@ -59,8 +61,8 @@ class EvaluationMethod(Protocol):
     :mod:`sb3_modec.evaluation.baseline_methods`).
 
     ``policy`` acts in the calibration rollouts and post-processes actions; ``step_pass`` builds one step's timed
-    pass from a Dict observation; ``using`` sets the device adapter (time budget -> module budget K) for a cell;
-    ``pass_factory`` gives the calibration's passes at each K; ``label_by_budget``: the calibration labels a sample
+    pass from a Dict observation (a cell's and the calibration's, see :mod:`sb3_modec.evaluation.steps`); ``using``
+    sets the device adapter (time budget -> module budget K); ``label_by_budget``: the calibration labels a sample
     by the K the method was given (a baseline may run a cheaper configuration) instead of its pass's own K.
     """
 
@@ -82,8 +84,6 @@ class EvaluationMethod(Protocol):
     def using(self, adapter: Optional[DeviceAdapter] = None, on_infeasible: str = "raise") -> Any: ...
 
     def step_pass(self, obs: dict[str, np.ndarray], device: Optional[Device] = None) -> Any: ...
-
-    def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory: ...
 
 
 @dataclass(frozen=True)
@@ -131,10 +131,6 @@ class Method:
         obs_tensor, _ = self.policy.obs_to_tensor(obs)
         return make_pass(self.policy, obs_tensor, device)  # type: ignore[arg-type]
 
-    def pass_factory(self, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
-        """The calibration's passes on ``observation`` (:func:`pass_factory`)."""
-        return pass_factory(self.policy, observation, device)
-
 
 def modec_methods(policy: MoDeCPolicy, name: str = "MoDeC", selectors: Sequence[str] = tuple(METHOD_SUFFIXES)) -> list[Method]:
     """
@@ -164,8 +160,7 @@ class PolicyPass:
 
     def __init__(self, policy: MoDeCPolicy, obs: dict[str, th.Tensor]) -> None:
         self.policy = policy
-        k = policy.budget_k(obs["budget"]).to(obs["budget"].dtype)
-        self.obs = {**obs, "budget": th.stack([k, th.zeros_like(k)], dim=1)}
+        self.obs = with_budget_k(policy, obs)
         with th.no_grad():
             mask = policy.select_mask(self.obs, deterministic=True)
         self.mask = policy.actor.base_net.full_mask(policy.device) if mask is None else mask
@@ -180,9 +175,19 @@ class PolicyPass:
         return self.action
 
 
-def make_pass(
-    policy: MoDeCPolicy, obs: dict[str, th.Tensor], device: Optional[Device] = None, prepare: bool = False
-) -> PolicyPass:
+def with_budget_k(policy: MoDeCPolicy, obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    """
+    The observation with its budget replaced by ``[K, 0]``, K the policy's (its device adapter's lookup for the time
+    budget, run here once), so that the selectors that read the budget afterwards look nothing up again.
+
+    :param policy: The policy, with its selector and adapter set
+    :param obs: Batch-1 Dict observation tensors
+    """
+    k = policy.budget_k(obs["budget"]).to(obs["budget"].dtype)
+    return {**obs, "budget": th.stack([k, th.zeros_like(k)], dim=1)}
+
+
+def make_pass(policy: MoDeCPolicy, obs: dict[str, th.Tensor], device: Optional[Device] = None) -> PolicyPass:
     """
     The pass a device times: the deployment runtime's (a :class:`PolicyPass` subclass,
     :class:`~sb3_modec.evaluation.runtime_pass.RuntimePass`) for a device that ``runs_runtime``
@@ -191,31 +196,12 @@ def make_pass(
     :param policy: The policy, with its selector (and adapter) set
     :param obs: Batch-1 Dict observation tensors
     :param device: The device that will time the pass (``None``: eager)
-    :param prepare: For the runtime: build the session of the pass's mask now if it has none (calibration)
     """
     if device is not None and getattr(device, "runs_runtime", False):
         from sb3_modec.evaluation.runtime_pass import RuntimePass, policy_runtime  # its module imports this one
 
-        return RuntimePass(policy, obs, policy_runtime(policy, getattr(device, "threads", 1)), prepare=prepare)
+        return RuntimePass(policy, obs, policy_runtime(policy, getattr(device, "threads", 1)))
     return PolicyPass(policy, obs)
-
-
-def pass_factory(policy: MoDeCPolicy, observation: dict[str, np.ndarray], device: Optional[Device] = None) -> PassFactory:
-    """
-    ``pass_factory(k)`` for the calibration: the cost and closure of the policy's pass on ``observation`` with K = k.
-
-    :param policy: The policy, with the selector to calibrate set
-    :param observation: A Dict observation from the env (its budget is replaced by ``[k, 0]``: no time budget)
-    :param device: The device to calibrate: the pass runs on the deployment runtime where it ``runs_runtime``
-        (and the sessions of the masks met here are built now, as a deployment builds them at load)
-    """
-
-    def factory(k: int) -> tuple[PassCost, PolicyPass]:
-        obs, _ = policy.obs_to_tensor({**observation, "budget": np.array([k, 0.0], dtype=np.float32)})
-        step = make_pass(policy, obs, device, prepare=True)  # type: ignore[arg-type]
-        return step.cost, step
-
-    return factory
 
 
 @contextmanager
@@ -232,54 +218,6 @@ def using_method(method: Method, adapter: Optional[DeviceAdapter] = None, on_inf
         policy.set_device_adapter(saved[2], saved[3])
 
 
-def env_action(policy: Any, action: th.Tensor) -> np.ndarray:
-    """The env action of a batch-1 actor output, post-processed as ``policy.predict`` does."""
-    actions = action.cpu().numpy().reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
-    if policy.squash_output:
-        actions = policy.unscale_action(actions)
-    assert isinstance(policy.action_space, spaces.Box)
-    return np.clip(actions, policy.action_space.low, policy.action_space.high)[0]
-
-
-class CalibrationEpisodes:
-    """
-    The inputs of an in-episode calibration: the env's current observation, stepped with each timed pass's action.
-
-    ``first()`` is the pass factory of the first reset's observation; ``next_input(run_pass)`` (the ``next_input`` of
-    :func:`~sb3_modec.devices.calibration.collect_latency_samples`) applies the action of the pass just timed, as
-    an evaluation episode does (untimed: the action's conversion, the env's step, a reset at an episode's end), and
-    returns the next observation's factory. :attr:`num_states` counts the distinct states timed.
-
-    :param method: The method, with its selector set
-    :param device: The device being calibrated (its passes run on the deployment runtime where it ``runs_runtime``)
-    :param env: Env with MoDeC's Dict observation
-    :param seed: Seed of the first reset (the later ones continue its RNG)
-    """
-
-    def __init__(self, method: EvaluationMethod, device: Device, env: BudgetWrapper, seed: int) -> None:
-        self.method, self.device, self.env = method, device, env
-        self.observation, _ = env.reset(seed=seed)
-        self._timed: set[bytes] = set()
-
-    @property
-    def num_states(self) -> int:
-        """Distinct (observation, task) states the timed passes ran on."""
-        return len(self._timed)
-
-    def first(self) -> PassFactory:
-        """The pass factory of the current observation."""
-        return self.method.pass_factory(self.observation, self.device)
-
-    def next_input(self, run_pass: Any) -> PassFactory:
-        """Apply the timed pass's action and return the next observation's pass factory."""
-        self._timed.add(state_key(self.observation))
-        if run_pass.action is None:
-            raise RuntimeError(f"device {self.device.label} did not run the calibration pass")
-        obs, _, terminated, truncated, _ = self.env.step(env_action(self.method.policy, run_pass.action))
-        self.observation = self.env.reset()[0] if terminated or truncated else obs
-        return self.first()
-
-
 def calibrate_method(
     method: EvaluationMethod,
     device: Device,
@@ -289,29 +227,28 @@ def calibrate_method(
     safety_margin: Optional[float] = None,
     seed: int = 0,
     quantile: float = EVAL_QUANTILE,
-    states: Optional[Sequence[dict[str, np.ndarray]]] = None,
     min_seconds: Optional[float] = None,
 ) -> Calibration:
     """
     Fit the method's device adapter on the device from passes on many env states, on a high latency percentile.
 
-    1. Samples (:func:`~sb3_modec.devices.calibration.collect_latency_samples`), round-robin over K (drift spreads
-       over every K), taken **in the method's own episodes** (:class:`CalibrationEpisodes`): each env step times the
-       pass at one K on the env's current observation and applies that pass's action, so that
+    1. Samples (:func:`~sb3_modec.evaluation.steps.episode_latency_samples`), round-robin over K (drift spreads over
+       every K), taken **in the method's own episodes by an evaluation cell's steps**: each env step times the pass
+       at one K on the env's current observation and applies that pass's action, so that
 
        - the timed states are those the method visits when it runs every K, not only the full net's (a calibration
          on full-K rollouts never timed the states that cheap masks lead to, nor their masks);
-       - each timed pass follows what precedes a pass in an evaluation episode: the previous action's conversion,
-         the env's step and wrappers, the pass's construction. On the host a pass timed right after another (on
-         fixed states) ran on warmer caches and its samples sat below the evaluation's steps at the same K, a gap
-         the targets of the fastest-fitting K had no headroom for.
+       - each timed pass follows exactly what precedes a pass in an evaluation cell
+         (:class:`~sb3_modec.evaluation.steps.EpisodeSteps`: the
+         adapter's lookup, the pass's construction, the bookkeeping, the previous action's conversion, the env's
+         step). On the host a pass timed after lighter work ran on warmer caches: passes timed back to back on
+         fixed states, and later a calibration loop of its own without the lookup, sat below the cells' steps at
+         the same K, a gap the targets of the fastest-fitting K had no headroom for.
 
-       ``N x samples_per_k`` steps at least: each K is timed on ``samples_per_k`` states of different steps
-       (distinct unless the env repeats a state). On a measured device (not ``simulated``: the host) the rounds go
-       on for :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS` by default, so that the samples span
-       the device's slow and fast stretches, and every K then has enough samples for its own percentile target.
-       With ``states`` given, each K is timed on those instead (round ``r`` on state ``r mod len(states)``), with no
-       env step in between.
+       ``N x samples_per_k`` steps at least, after 2 warmup rounds. On a measured device (not ``simulated``: the
+       host) the rounds go on for :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS` by default, so
+       that the samples span the device's slow and fast stretches, and every K then has enough samples for its own
+       percentile target.
     2. Fit: :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`: per-K medians and the spread measured on
        the device (the ``quantile`` of the pooled deviations from the medians, upper-bounded at 90% confidence),
        then L_DA (eq. 13) on those targets.
@@ -323,36 +260,25 @@ def calibrate_method(
     :param method: An adaptive method (MoDeC's, or a one-model baseline's: its samples are labelled by the module
         budget K it was given, see :attr:`EvaluationMethod.label_by_budget`)
     :param device: The device
-    :param env: Env with MoDeC's Dict observation
+    :param env: Env with MoDeC's Dict observation (its budgets are restored afterwards)
     :param samples_per_k: Latency samples per K
     :param penalty: p of eq. 13
     :param safety_margin: ``None`` (default): measured spread; a number >= 0: a fixed margin instead
     :param seed: Seed of the calibration episodes' first reset
     :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``)
-    :param states: Fixed calibration states to time every K on instead of the method's episodes
     :param min_seconds: Sample for at least this many seconds (``None``: the default above; 0: ``samples_per_k``
         rounds only)
     """
     if min_seconds is None:
         min_seconds = 0.0 if device.simulated else DEFAULT_MEASURED_SECONDS
-    with method.using():
-        if getattr(device, "runs_runtime", False):  # export on the states the policy visits
-            from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime
+    if getattr(device, "runs_runtime", False):  # export on the states the policy visits
+        from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime
 
+        with method.using():
             export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
-            prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
-            prepare_runtime(method.policy, getattr(device, "threads", 1), export_states)
-        episodes = CalibrationEpisodes(method, device, env, seed) if states is None else None
-        samples = collect_latency_samples(
-            device,
-            [method.pass_factory(state, device) for state in states] if episodes is None else episodes.first(),
-            range(1, method.total_modules + 1),
-            samples_per_k,
-            label_by_budget=method.label_by_budget,
-            next_input=None if episodes is None else episodes.next_input,
-            min_seconds=min_seconds,
-        )
-        num_states = len({state_key(state) for state in states[:samples_per_k]}) if episodes is None else episodes.num_states
+        prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
+        prepare_runtime(method.policy, getattr(device, "threads", 1), export_states)
+    samples, num_states = episode_latency_samples(method, device, env, samples_per_k, seed, min_seconds, quantile=quantile)
     adapter, targets = fit_percentile_adapter(
         samples, method.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label
     )

@@ -12,6 +12,7 @@ from typing import Optional, Union
 import numpy as np
 
 from sb3_modec.common.budgets import MovingBudget
+from sb3_modec.devices.calibration import DEFAULT_MEASURED_SECONDS
 from sb3_modec.evaluation.results import Budget, CellResult, ConstrainedResults
 
 MISSING = "-"
@@ -160,6 +161,7 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
         if margin is None
         else f"a fixed safety margin of {100 * margin:.0f}% of the latency"
     )
+    seconds = DEFAULT_MEASURED_SECONDS if settings.get("min_seconds") is None else settings["min_seconds"]
     online = settings.get("online_adapter")
     online_text = (
         f" Online adapter: each cell's pi_da refits itself from the latency of its steps ({online or 'default settings'})."
@@ -168,8 +170,10 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
     )
     lines += [
         f"Env `{settings.get('env_id')}`, {settings.get('episodes')} episodes per cell (seed {settings.get('seed')}). "
-        f"Device adapters fitted on {settings.get('samples_per_k')} latency samples per K, taken in the method's own "
-        "episodes (each step times one K, round-robin, and applies its action), on a high latency percentile with penalty "
+        f"Device adapters fitted on at least {settings.get('samples_per_k')} latency samples per K (a measured device: "
+        f"rounds for at least {seconds:g} s; the calibration table gives the count), taken in the method's own "
+        "episodes by the evaluation's steps (each step times one K, round-robin, and applies its action), "
+        "on a high latency percentile with penalty "
         f"p = {settings.get('penalty')} (eq. 13) and {margin_text}.{online_text} A step over its budget is a "
         "violation: the previous action is applied (the zero action at an episode's first step). A moving budget "
         "('walk ...', 'schedule ...') changes at every step and each step is held to its own. "
@@ -200,9 +204,21 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
     return "\n".join(lines) + "\n"
 
 
+#: Decimals of the calibration samples' latencies (ms) in ``results.json``: 1 ns, the timer's resolution
+SAMPLE_DECIMALS = 6
+
+
 def write_json(results: ConstrainedResults, path: Union[str, Path]) -> None:
-    """Every number of the evaluation (cells, calibration samples, settings) as JSON."""
-    Path(path).write_text(json.dumps(results.to_dict(), indent=1))
+    """
+    Every number of the evaluation (cells, calibration samples, settings) as compact JSON (no indentation; latencies of
+    the samples to :data:`SAMPLE_DECIMALS` decimals): a host calibration keeps 30 s of samples per method, a few
+    hundred thousand per evaluation, which indented JSON wrote as 13 MB. ``report.md`` and ``results.csv`` are the
+    human-readable views.
+    """
+    data = results.to_dict()
+    for calibration in data["calibrations"]:
+        calibration["samples"] = [[k, round(latency, SAMPLE_DECIMALS)] for k, latency in calibration["samples"]]
+    Path(path).write_text(json.dumps(data, separators=(",", ":")))
 
 
 def write_csv(results: ConstrainedResults, path: Union[str, Path]) -> None:

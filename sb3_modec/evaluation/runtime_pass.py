@@ -22,7 +22,7 @@ from sb3_modec.baselines.budgeted import BudgetedPolicy
 from sb3_modec.devices import PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.evaluation.baseline_methods import BaselinePolicy, step_k
-from sb3_modec.evaluation.methods import PolicyPass
+from sb3_modec.evaluation.methods import PolicyPass, with_budget_k
 from sb3_modec.modec.policies import MoDeCPolicy
 
 #: States on which the export collects the masks pi_ms picks for every K (the runtime builds their sessions when it
@@ -96,32 +96,34 @@ def policy_runtime(
 
 class RuntimePass(PolicyPass):
     """
-        One batch-1 deployed pass of a policy with its current selector, run by the deployment runtime.
+    One batch-1 deployed pass of a policy with its current selector, run by the deployment runtime.
 
-        Like :class:`sb3_modec.evaluation.methods.PolicyPass`: the mask defining the :class:`PassCost` is chosen
-        beforehand (untimed, with the policy's device adapter), and calling the object runs the pass. ``"ms"`` runs
-        pi_ms and the actor on the runtime (K from that mask); ``"full"`` the full net's session; ``"random"`` and
-        ``"fixed"`` the actor on the mask drawn beforehand (for ``"random"``, from a pool of random masks per K whose
-    sessions are built once, :func:`random_pool`); ``"ims"`` (not in the runtime, see
-        :mod:`sb3_modec.runtime.runtime`) pi_ims eagerly in torch, then the actor on the runtime.
-        :attr:`action` holds the action in the policy's [-1, 1] scale, as the eager pass's.
+    Like :class:`sb3_modec.evaluation.methods.PolicyPass`: the mask defining the :class:`PassCost` is chosen
+    beforehand (untimed, with the policy's device adapter, looked up once: :attr:`obs` carries ``[K, 0]``), and calling
+    the object runs the pass. ``"ms"`` runs pi_ms and the actor on the runtime (K from that mask); ``"full"`` the full
+    net's session; ``"random"`` and ``"fixed"`` the actor on the mask drawn beforehand (for ``"random"``, from a pool of
+    random masks per K whose sessions are built once, :func:`random_pool`); ``"ims"`` pi_ims's K picks and the actor
+    on the runtime (:meth:`~sb3_modec.runtime.ModularRuntime.act_iterative`). :attr:`action` holds the action in the
+    policy's [-1, 1] scale, as the eager pass's.
 
-        :param policy: The policy
-        :param obs: Batch-1 Dict observation tensors
-        :param runtime: The policy's runtime (:func:`policy_runtime`)
-        :param prepare: Build the session of this pass's mask now if it has none (calibration does; an episode's
-            pass does not: a mask without a session runs the generic graph, timed as it is, and is counted)
+    A mask without a session runs the generic graph, timed as it is (and counted by the runtime's ``misses``);
+    :meth:`prepare_session` builds the session (the calibration does, then times the pass again).
+
+    :param policy: The policy
+    :param obs: Batch-1 Dict observation tensors
+    :param runtime: The policy's runtime (:func:`policy_runtime`)
     """
 
-    def __init__(self, policy: MoDeCPolicy, obs: dict[str, th.Tensor], runtime, prepare: bool = False) -> None:
+    def __init__(self, policy: MoDeCPolicy, obs: dict[str, th.Tensor], runtime) -> None:
         # Not PolicyPass.__init__: its mask comes from the eager torch selector, a millisecond of torch dispatch run
         # right before the timed call, which a board running this runtime never runs (and which left every timed call
         # cache-cold). pi_ms's mask comes from the runtime's own selector instead (the same top-K, tested).
-        self.policy, self.obs, self.runtime, self.selector = policy, obs, runtime, policy.selector
+        self.policy, self.runtime, self.selector = policy, runtime, policy.selector
         self._observation = obs["observation"].cpu().numpy().astype(np.float32).reshape(1, -1)
         self._task = obs["task"].cpu().numpy().astype(np.float32).reshape(1, -1)
         self._env_action: Optional[np.ndarray] = None
-        k = int(policy.budget_k(obs["budget"])[0])
+        self.obs = with_budget_k(policy, obs)  # the adapter's lookup, once: the selectors below see [K, 0]
+        k = int(self.obs["budget"][0, 0])
         if self.selector == "ms":
             mask = runtime.select(self._observation, self._task, k)
         elif self.selector == "random":  # one of the K's pool of random masks (see random_pool)
@@ -129,15 +131,19 @@ class RuntimePass(PolicyPass):
             mask = pool[int(_RANDOM_DRAWS.integers(len(pool)))]
         elif self.selector == "full":
             mask = np.ones(policy.total_modules, dtype=bool)
-        else:  # "fixed", "ims": the policy's own choice (pi_ims runs eagerly in the timed pass as well)
+        elif self.selector == "ims":
+            mask = runtime.select_iterative(self._observation, self._task, k)
+        else:  # "fixed": the policy's own mask
             with th.no_grad():
-                mask = policy.select_mask(obs, deterministic=True).cpu().numpy() > 0.5
+                mask = policy.select_mask(self.obs, deterministic=True).cpu().numpy() > 0.5
         self._mask = mask
         self.mask = th.as_tensor(mask, dtype=th.float32)
         self.cost = policy.pass_cost(self.mask)
         self.k = self.cost.k
-        if prepare:
-            runtime.prepare([self._mask], skip_missing=True)
+
+    def prepare_session(self) -> int:
+        """Build the session of this pass's mask if it has none (and its pattern a template); return how many were built."""
+        return self.runtime.prepare([self._mask], skip_missing=True)
 
     @property
     def action(self) -> Optional[th.Tensor]:  # type: ignore[override]
@@ -153,9 +159,7 @@ class RuntimePass(PolicyPass):
         elif self.selector == "full":
             action = runtime.full_action(self._observation, self._task)
         elif self.selector == "ims":
-            with th.no_grad():
-                mask = self.policy.select_mask(self.obs, deterministic=True)
-            action = runtime.run_actor(self._observation, self._task, mask.cpu().numpy() > 0.5)
+            action = runtime.act_iterative(self._observation, self._task, self.k)
         else:
             action = runtime.run_actor(self._observation, self._task, self._mask)
         self._env_action = action
@@ -223,6 +227,15 @@ class BaselineRuntimePass:
             self.configuration = th.as_tensor(runtime.choose(self._observation, self._task), dtype=th.float32)
         self.cost: PassCost = policy.pass_cost(self.configuration)
         self._env_action: Optional[np.ndarray] = None
+
+    def prepare_session(self) -> int:
+        """
+        Build the sessions this observation's configuration needs if it has none (D2NN's masks, DRNet's paths; DS-Net's
+        and RL-AA's configurations all have sessions from the export); return how many were built.
+        """
+        if isinstance(self.policy, BudgetedPolicy):
+            return 0
+        return self.runtime.prepare_state(self._observation[0], self._task[0])
 
     @property
     def action(self) -> Optional[th.Tensor]:
