@@ -231,7 +231,10 @@ def export(args: argparse.Namespace) -> None:
         f"on {args.states} states (sessions built when the runtime loads)"
     )
     if report.checked:
-        print(f"Max |runtime - predict| over {report.checked} random observations and K: {report.max_error:.2e}")
+        print(
+            f"Max |runtime - predict| (pi_ms's and pi_ims's passes) over {report.checked} random observations and K: "
+            f"{report.max_error:.2e}"
+        )
 
 
 def env_states(env_id: str, num_modules: int, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

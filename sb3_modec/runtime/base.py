@@ -18,6 +18,18 @@ import onnxruntime as ort
 from sb3_modec.runtime.sessions import ort_value, session_options
 
 
+def check_budget(k: int, num_budgets: int) -> int:
+    """A module budget K as an int, with a ``ValueError`` unless it lies in 1..N (``num_budgets``)."""
+    if not 1 <= int(k) <= num_budgets:
+        raise ValueError(f"the module budget K must be in 1..{num_budgets}, got {k}")
+    return int(k)
+
+
+def observation_k(observation: dict[str, np.ndarray]) -> int:
+    """The module budget K of the package's Dict observation (``observation["budget"][0]``)."""
+    return round(float(np.asarray(observation["budget"]).reshape(-1)[0]))
+
+
 class StepRuntime(ABC):
     """
     The deployed pass of one exported model on one observation.
@@ -51,20 +63,23 @@ class StepRuntime(ABC):
     def _value(self, array: np.ndarray) -> ort.OrtValue:
         return ort_value(array, self._keep_alive)
 
-    def _inputs(self, observation: np.ndarray, task: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        observation = np.asarray(observation, dtype=np.float32).reshape(1, -1)
-        task = np.asarray(task, dtype=np.float32).reshape(1, -1)
-        if observation.shape[1] != self.observation_dim or task.shape[1] != self.num_tasks:
+    def _write_inputs(self, observation: np.ndarray, task: np.ndarray) -> None:
+        """
+        Check one step's inputs and copy them into the bound buffers (as float32), which every session and selector
+        of the step then reads: one check and one copy per step (at batch 1 each numpy call is a sizeable share of a
+        small net's pass).
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot (any shape with ``num_tasks`` values)
+        """
+        observation, task = np.asarray(observation), np.asarray(task)
+        if observation.size != self.observation_dim or task.size != self.num_tasks:
             raise ValueError(
                 f"expected one observation of {self.observation_dim} values and a task one-hot of {self.num_tasks}, "
-                f"got {observation.shape[1]} and {task.shape[1]}"
+                f"got {observation.size} and {task.size}"
             )
-        return observation, task
-
-    def _write_inputs(self, observation: np.ndarray, task: np.ndarray) -> None:
-        """Copy one step's (checked) inputs into the bound buffers."""
-        np.copyto(self._observation_buffer, observation)
-        np.copyto(self._task_buffer, task)
+        self._observation_buffer[0] = observation.reshape(-1)
+        self._task_buffer[0] = task.reshape(-1)
 
     @abstractmethod
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
@@ -79,8 +94,4 @@ class StepRuntime(ABC):
 
     def predict(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """:meth:`act` on the package's Dict observation, K read from ``observation["budget"][0]``."""
-        return self.act(
-            observation["observation"],
-            observation["task"],
-            round(float(np.asarray(observation["budget"]).reshape(-1)[0])),
-        )
+        return self.act(observation["observation"], observation["task"], observation_k(observation))

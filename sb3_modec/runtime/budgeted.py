@@ -26,7 +26,7 @@ from typing import ClassVar, Union
 
 import numpy as np
 
-from sb3_modec.runtime.base import StepRuntime
+from sb3_modec.runtime.base import StepRuntime, check_budget
 from sb3_modec.runtime.manifest import check_contents, read_manifest
 from sb3_modec.runtime.sessions import BoundSession, session_options
 
@@ -77,9 +77,7 @@ class BudgetedRuntime(StepRuntime):
 
     def _choose(self, k: int) -> int:
         """The gate's configuration for the inputs already in the buffers."""
-        if not 1 <= k <= self.num_budgets:
-            raise ValueError(f"the module budget K must be in 1..{self.num_budgets}, got {k}")
-        self._k_buffer[0] = k
+        self._k_buffer[0] = check_budget(k, self.num_budgets)
         self._gate.run()
         return int(self._choice_buffer[0])
 
@@ -91,8 +89,8 @@ class BudgetedRuntime(StepRuntime):
         :param task: The task one-hot
         :param k: The module budget, 1..N
         """
-        self._write_inputs(*self._inputs(observation, task))
-        return self._choose(int(k))
+        self._write_inputs(observation, task)
+        return self._choose(k)
 
     def run_configuration(self, observation: np.ndarray, task: np.ndarray, index: int) -> np.ndarray:
         """
@@ -102,14 +100,14 @@ class BudgetedRuntime(StepRuntime):
         """
         if not 0 <= int(index) < self.num_configurations:
             raise ValueError(f"configuration index must be in 0..{self.num_configurations - 1}, got {index}")
-        self._write_inputs(*self._inputs(observation, task))
+        self._write_inputs(observation, task)
         self._configurations[int(index)].run()
         return self._action_buffer[0].copy()
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """The deployed pass: the gate's configuration within K, then only that configuration (see the base class)."""
-        self._write_inputs(*self._inputs(observation, task))
-        self._configurations[self._choose(int(k))].run()
+        self._write_inputs(observation, task)
+        self._configurations[self._choose(k)].run()
         return self._action_buffer[0].copy()
 
     def __repr__(self) -> str:

@@ -20,18 +20,12 @@ from typing import ClassVar, Union
 
 import numpy as np
 
+from sb3_modec.runtime.base import check_budget
 from sb3_modec.runtime.manifest import check_contents, read_manifest
 from sb3_modec.runtime.masked_actor import MaskedActorRuntime, check_actor_folder
 from sb3_modec.runtime.sessions import BoundSession, session_options
 
 CONTROL_NODES_FILE = "control_nodes.onnx"
-
-
-def check_budget(k: int, num_budgets: int) -> int:
-    """The module budget K of an observation, checked in 1..N as a per-condition policy checks it (never used)."""
-    if not 1 <= int(k) <= num_budgets:
-        raise ValueError(f"the module budget K must be in 1..{num_budgets}, got {k}")
-    return int(k)
 
 
 class D2NNRuntime(MaskedActorRuntime):
@@ -81,7 +75,7 @@ class D2NNRuntime(MaskedActorRuntime):
 
     def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
         """The (N,) bool mask the control nodes keep for one state (``policy.configuration(obs)``)."""
-        self._write_inputs(*self._inputs(observation, task))
+        self._write_inputs(observation, task)
         return self._choose()
 
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
@@ -91,9 +85,8 @@ class D2NNRuntime(MaskedActorRuntime):
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """The deployed pass: the control nodes' mask, then only its modules (K is only checked)."""
         check_budget(k, self.num_budgets)
-        observation, task = self._inputs(observation, task)
         self._write_inputs(observation, task)
-        return self._run_actor(observation, task, self._choose())
+        return self._run_actor(self._choose())
 
     def __repr__(self) -> str:
         return (

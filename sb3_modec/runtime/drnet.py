@@ -26,8 +26,7 @@ from typing import ClassVar, Union
 import numpy as np
 import onnxruntime as ort
 
-from sb3_modec.runtime.base import StepRuntime
-from sb3_modec.runtime.d2nn import check_budget
+from sb3_modec.runtime.base import StepRuntime, check_budget
 from sb3_modec.runtime.manifest import check_contents, read_manifest
 from sb3_modec.runtime.sessions import BoundSession, session_options
 
@@ -224,14 +223,14 @@ class DRNetRuntime(StepRuntime):
     def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
         """The (C, E) bool edge gates of the pass on one state (``policy.configuration(obs)``; the pass runs to find
         them, as the gates of a cell read its input)."""
-        self._write_inputs(*self._inputs(observation, task))
+        self._write_inputs(observation, task)
         self._run()
         return self._gates.copy()
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """The deployed pass: cell by cell, the gates, then only the active paths (K is only checked)."""
         check_budget(k, self.num_budgets)
-        self._write_inputs(*self._inputs(observation, task))
+        self._write_inputs(observation, task)
         self._run()
         return self._action_buffer[0].copy()
 

@@ -2,10 +2,11 @@
 Export a MoDeC policy for the deployment runtime (:class:`sb3_modec.runtime.ModularRuntime`): needs torch and onnx.
 
 The folder holds ``manifest.json`` (a versioned JSON file, :func:`sb3_modec.common.json_files.write_json_file`),
-``weights.bin`` (the actor's weights, once), ``selector.onnx`` (pi_ms's scores), ``generic.onnx`` (the dense masked
-actor, for any mask) and one template per per-layer count pattern (``actor_<counts>.onnx``), see
-:mod:`sb3_modec.runtime.graphs`. The manifest also lists the masks pi_ms picks on ``num_states`` states for every
-K: the runtime builds their sessions when it loads, so the deployed pass does not stall on them.
+``weights.bin`` (the actor's weights, once, and pi_ms's and pi_ims's for the runtime's numpy selectors),
+``selector.onnx`` (pi_ms's scores), ``generic.onnx`` (the dense masked actor, for any mask) and one template per
+per-layer count pattern (``actor_<counts>.onnx``), see :mod:`sb3_modec.runtime.graphs`. The manifest also lists the
+masks pi_ms and pi_ims pick on ``num_states`` states for every K: the runtime builds their sessions when it loads, so
+the deployed pass does not stall on them.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from torch import nn
 
 from sb3_modec.common.json_files import write_json_file
 from sb3_modec.modec.policies import MoDeCActor, MoDeCPolicy
+from sb3_modec.runtime.base import observation_k
 from sb3_modec.runtime.graphs import (
     GENERIC_NAME,
     WEIGHTS_FILE,
@@ -44,7 +46,7 @@ from sb3_modec.runtime.masked_actor import mask_key
 from sb3_modec.runtime.runtime import SELECTOR_FILE, ModularRuntime
 from sb3_modec.version import __version__
 
-#: Default number of states on which the masks pi_ms picks are collected (for every K)
+#: Default number of states on which the masks pi_ms and pi_ims pick are collected (for every K)
 DEFAULT_STATES = 256
 #: Templates are written for every count pattern up to this many (624 for 4 x 4), else for the listed masks' only
 MAX_TEMPLATES = 1024
@@ -58,7 +60,8 @@ class ExportReport:
     :param folder: The folder
     :param masks: Number of masks listed for sessions at load
     :param templates: Number of count-pattern templates
-    :param max_error: Largest ``|runtime - predict|`` over the check observations (``nan`` without a check)
+    :param max_error: Largest ``|runtime - predict|`` over the check observations, of MoDeC's and MoDeC-I's passes
+        (``nan`` without a check)
     :param checked: Number of (observation, K) pairs checked
     """
 
@@ -111,12 +114,14 @@ def actor_arrays(actor: MoDeCActor, action_space: spaces.Box) -> dict[str, np.nd
 
 
 def weight_layout(policy: MoDeCPolicy) -> WeightLayout:
-    """The actor's weights and action bounds (:func:`actor_arrays`), and pi_ms's for the runtime's numpy selector."""
+    """The actor's weights and action bounds (:func:`actor_arrays`), and pi_ms's and pi_ims's for the runtime's numpy
+    selectors (``sel*`` and ``ims*``)."""
     check_box_actions(policy)
     arrays = actor_arrays(policy.actor, policy.action_space)  # type: ignore[arg-type]
     modules = {name: arrays.pop(name) for name in list(arrays) if name.startswith("mod")}
-    for index, (weight, bias) in enumerate(mlp_arrays(policy.ms_selector.net)):
-        arrays[f"sel{index}.w"], arrays[f"sel{index}.b"] = weight, bias
+    for prefix, selector in (("sel", policy.ms_selector), ("ims", policy.ims_selector)):
+        for index, (weight, bias) in enumerate(mlp_arrays(selector.net)):
+            arrays[f"{prefix}{index}.w"], arrays[f"{prefix}{index}.b"] = weight, bias
     return WeightLayout({**arrays, **modules})  # last: the big arrays
 
 
@@ -183,15 +188,18 @@ def sample_states(policy: BasePolicy, num_states: int, seed: int = 0) -> tuple[n
 
 
 def selected_masks(policy: MoDeCPolicy, states: np.ndarray, tasks: np.ndarray) -> Counter:
-    """How often pi_ms (greedy) picks each mask over the states, for every K in 1..N: mask key -> count."""
+    """How often pi_ms and pi_ims (greedy) pick each mask over the states, for every K in 1..N: mask key -> count."""
     n = policy.total_modules
     counter: Counter = Counter()
     observation = th.as_tensor(states, device=policy.device).flatten(1)
     task = th.as_tensor(tasks, device=policy.device)
     with th.no_grad():
         for k in range(1, n + 1):
-            masks = policy.ms_selector.select(observation, task, th.full((len(states),), k, device=policy.device))
-            counter.update(mask_key(mask) for mask in masks.cpu().numpy())
+            budget = th.full((len(states),), k, device=policy.device)
+            one_step = policy.ms_selector.select(observation, task, budget)
+            iterative = policy.ims_selector.select(observation, task, budget)[0]
+            for masks in (one_step, iterative):
+                counter.update(mask_key(mask) for mask in masks.cpu().numpy())
     return counter
 
 
@@ -266,7 +274,7 @@ def export_runtime(
     """
     Write the folder the deployment runtime loads (see the module docstring), then check it against ``predict``.
 
-    :param policy: The policy (its pi_ms selector is exported, whatever the current selector)
+    :param policy: The policy (its pi_ms and pi_ims selectors are exported, whatever the current selector)
     :param folder: Output folder (created; an existing runtime folder is replaced, any other non-empty one refused)
     :param states: ``(states, task one-hots)`` on which to collect pi_ms's masks (e.g. env states), else
         ``num_states`` sampled ones (:func:`sample_states`)
@@ -292,33 +300,45 @@ def export_runtime(
     masks, templates = content["masks"], content["templates"]
     max_error = float("nan")
     if check > 0:
-        max_error = check_runtime(policy, ModularRuntime(folder), check, seed)
+        runtime = ModularRuntime(folder)
+        max_error = max(check_runtime(policy, runtime, check, seed, selector=selector) for selector in ("ms", "ims"))
     return ExportReport(folder, len(masks), len(templates), max_error, check)
 
 
 def check_runtime(
-    policy: MoDeCPolicy, runtime: ModularRuntime, count: int, seed: int = 0, ks: Optional[Sequence[int]] = None
+    policy: MoDeCPolicy,
+    runtime: ModularRuntime,
+    count: int,
+    seed: int = 0,
+    ks: Optional[Sequence[int]] = None,
+    selector: str = "ms",
 ) -> float:
     """
-    Largest ``|runtime.act - predict(deterministic=True)|`` with the ``"ms"`` selector over random observations and K.
+    Largest ``|runtime - predict(deterministic=True)|`` over random observations and K: ``runtime.act`` against the
+    ``"ms"`` selector's ``predict``, or ``runtime.act_iterative`` against the ``"ims"`` selector's.
 
     :param policy: The exported policy
     :param runtime: Its runtime
     :param count: Number of (observation, K) pairs
     :param seed: Seed of the observations and K
     :param ks: K of each pair (default: uniform in 1..N)
+    :param selector: ``"ms"`` (pi_ms, MoDeC) or ``"ims"`` (pi_ims, MoDeC-I)
     """
+    if selector not in ("ms", "ims"):
+        raise ValueError(f"selector must be 'ms' or 'ims', got {selector!r}")
     observations = check_observations(policy, count, policy.total_modules, seed, ks)
     saved = (policy.selector, policy.fixed_mask, policy.device_adapter, policy.on_infeasible)
-    policy.set_selector("ms")
+    policy.set_selector(selector)
     policy.set_device_adapter(None)
+    act = runtime.act if selector == "ms" else runtime.act_iterative
     errors = []
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a mask without a session runs the generic graph: checked as well
             for obs in observations:
                 expected = policy.predict(obs, deterministic=True)[0]
-                errors.append(float(np.abs(runtime.predict(obs) - expected).max()))
+                action = act(obs["observation"], obs["task"], observation_k(obs))
+                errors.append(float(np.abs(action - expected).max()))
     finally:
         policy.set_selector(saved[0], saved[1] if saved[0] == "fixed" else None)
         policy.set_device_adapter(saved[2], saved[3])

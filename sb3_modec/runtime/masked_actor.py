@@ -89,6 +89,7 @@ class MaskedActorRuntime(StepRuntime):
         self.num_layers = int(self.manifest["num_layers"])
         self.num_modules = int(self.manifest["num_modules"])
         self.total_modules = self.num_layers * self.num_modules
+        self._full_mask = np.ones(self.total_modules, dtype=bool)
         flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
         self._arrays: dict[str, np.ndarray] = {}
         for name, (offset, shape) in self.manifest["weights"].items():
@@ -139,7 +140,16 @@ class MaskedActorRuntime(StepRuntime):
 
     def has_session(self, mask: np.ndarray) -> bool:
         """Whether a mask runs on its specialised session (else on the generic graph)."""
-        return self._key(self.check_mask(mask)) in self._sessions
+        return self.session(mask) is not None
+
+    def session(self, mask: np.ndarray) -> Union[BoundSession, None]:
+        """
+        A mask's specialised session, bound to the runtime's input and action buffers (``None``: it has none).
+
+        :meth:`BoundSession.run <sb3_modec.runtime.sessions.BoundSession.run>` runs it on the buffers' current
+        contents, without the input checks and copies of :meth:`run_actor`: for timing the session alone.
+        """
+        return self._sessions.get(self._key(self.check_mask(mask)))
 
     def has_template(self, mask: np.ndarray) -> bool:
         """Whether the export has the template of this mask's per-layer module counts (so it can get a session)."""
@@ -208,14 +218,21 @@ class MaskedActorRuntime(StepRuntime):
 
         :return: the deterministic action in the env's bounds, shape (action_dim,)
         """
-        observation, task = self._inputs(observation, task)
-        return self._run_actor(observation, task, self.check_mask(mask))
+        self._write_inputs(observation, task)
+        return self._run_actor(mask)
 
-    def _run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def _run_actor(self, mask: np.ndarray) -> np.ndarray:
+        """
+        The actor on the inputs in the buffers. A bool (N,) mask is looked up as it is: a mask with a session was
+        checked when the session was built, so only a mask without one (or of another type) is checked here.
+        """
         self.calls += 1
-        bound = self._sessions.get(self._key(mask))
+        exact = isinstance(mask, np.ndarray) and mask.dtype == bool and mask.shape == (self.total_modules,)
+        bound = self._sessions.get(self._key(mask)) if exact else None
+        if bound is None:
+            mask = self.check_mask(mask)
+            bound = self._sessions.get(self._key(mask))
         if bound is not None:
-            self._write_inputs(observation, task)
             bound.run()
             return self._action_buffer[0].copy()
         self.misses += 1
@@ -227,9 +244,10 @@ class MaskedActorRuntime(StepRuntime):
                 "as slow as the full net. Add sessions with prepare() (see .missed_masks)",
                 stacklevel=3,
             )
-        return self._generic.run(None, {"observation": observation, "task": task, "mask": mask.astype(np.float32)})[0][0]
+        feed = {"observation": self._observation_buffer, "task": self._task_buffer, "mask": mask.astype(np.float32)}
+        return self._generic.run(None, feed)[0][0]
 
     def full_action(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
         """The full net's deployed pass (every module, no selector), on its own specialised session."""
-        observation, task = self._inputs(observation, task)
-        return self._run_actor(observation, task, np.ones(self.total_modules, dtype=bool))
+        self._write_inputs(observation, task)
+        return self._run_actor(self._full_mask)

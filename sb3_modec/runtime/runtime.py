@@ -21,9 +21,12 @@ Design, and the measurement behind it (numbers in ``docs/results/latency_vs_k.md
 * pi_ms (a two-layer MLP of a few thousand multiply-adds) and its top-K run in numpy by default, or as the exported
   selector graph (scores and ``TopK``) with ``selector="onnx"``: the two measured within noise of each other (the
   "selector alone" lines of the results page), so the default keeps the step at one ONNX Runtime call.
-* MoDeC-I's iterative selector pi_ims is not in the runtime: it runs K sequential selector calls whose inputs
-  depend on the previous picks, which on ONNX Runtime means K session runs (or a ``Loop``) per step, the cost
-  the one-step selector pi_ms was distilled to remove (the paper's point); ``predict`` with ``"ims"`` runs it.
+* MoDeC-I's iterative selector pi_ims runs in numpy as well (:meth:`ModularRuntime.act_iterative`): K sequential
+  calls of its MLP, each on the state, the task, K and the picks so far, then the greedy next pick, in buffers
+  allocated once. Its cost grows with K, the cost the one-step selector pi_ms was distilled to remove (the paper's
+  point), and that is what the runtime lets a board measure. Not as an ONNX graph: K session runs (or a ``Loop``) per
+  step would add ONNX Runtime's per-call overhead K times. An export written before pi_ims was exported has no
+  ``ims*`` weights: :meth:`ModularRuntime.act_iterative` then raises a ``ValueError`` (export again).
 """
 
 from __future__ import annotations
@@ -35,10 +38,19 @@ from typing import Union
 import numpy as np
 import onnxruntime as ort
 
+from sb3_modec.runtime.base import check_budget
 from sb3_modec.runtime.manifest import read_manifest
 from sb3_modec.runtime.masked_actor import MaskedActorRuntime, check_actor_folder
 
 SELECTOR_FILE = "selector.onnx"
+
+
+def layer_count(manifest: dict, prefix: str) -> int:
+    """Linear layers of an exported MLP in the manifest's weights (``<prefix>0.w``, ``<prefix>1.w``, ...)."""
+    count = 0
+    while f"{prefix}{count}.w" in manifest["weights"]:
+        count += 1
+    return count
 
 
 def load_manifest(folder: Union[str, Path]) -> dict:
@@ -81,17 +93,14 @@ class ModularRuntime(MaskedActorRuntime):
             raise ValueError(f"selector must be 'numpy' or 'onnx', got {selector!r}")
         self.selector = selector
         manifest = load_manifest(folder)
-        count = sum(1 for name in manifest["weights"] if name.startswith("sel") and name.endswith(".w"))
-        if count == 0:
+        if layer_count(manifest, "sel") == 0:
             raise ValueError(f"{folder}: the weights hold no selector layers (sel0.w ...)")
         super().__init__(folder, manifest, threads, masks, max_sessions, prepack)
-        # The numpy selector's buffers: each layer's input ends with a 1 that multiplies the bias row of its
+        # The numpy selectors' buffers: each layer's input ends with a 1 that multiplies the bias row of its
         # weights (W stacked on b), so a layer is one np.dot, then the ReLU, in place
-        self._selector_weights = [
-            np.vstack([self._arrays[f"sel{i}.w"], self._arrays[f"sel{i}.b"][None]]) for i in range(count)
-        ]
-        self._selector_input = np.ones(self.observation_dim + self.num_tasks + 2, np.float32)
-        self._selector_hidden = [np.ones(weight.shape[1] + 1, np.float32) for weight in self._selector_weights]
+        inputs = self.observation_dim + self.num_tasks + 1  # (state, task, K / N)
+        self._ms = self._numpy_mlp(manifest, "sel", inputs)
+        self._ims = self._numpy_mlp(manifest, "ims", inputs + self.total_modules) if layer_count(manifest, "ims") else None
         self._selector = ort.InferenceSession(
             str(self.folder / SELECTOR_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
@@ -109,34 +118,102 @@ class ModularRuntime(MaskedActorRuntime):
         :param k: Number of modules, 1..N
         :return: (N,) bool mask with exactly K ones
         """
-        observation, task = self._inputs(observation, task)
-        return self._select(observation, task, k)
+        self._write_inputs(observation, task)
+        return self._select(k)
 
-    def _select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """pi_ms's top-K as an (N,) bool mask."""
-        k = int(k)
-        if not 1 <= k <= self.total_modules:
-            raise ValueError(f"the number of modules K must be in 1..{self.total_modules}, got {k}")
-        fraction = np.array([[np.float32(k) / np.float32(self.total_modules)]], dtype=np.float32)
+    def _select(self, k: int) -> np.ndarray:
+        """pi_ms's top-K as an (N,) bool mask, for the inputs in the buffers."""
+        k, fraction = self._budget(k)
         if self.selector == "onnx":
-            feed = {"observation": observation, "task": task, "k_fraction": fraction, "k": np.array([k], np.int64)}
+            feed = {
+                "observation": self._observation_buffer,
+                "task": self._task_buffer,
+                "k_fraction": np.array([[fraction]], dtype=np.float32),
+                "k": np.array([k], np.int64),
+            }
             indices = self._selector.run(["indices"], feed)[0][0]
         else:  # in place, in buffers allocated once: numpy's per-call overhead is most of this MLP's time
-            x = self._selector_input
-            x[: self.observation_dim] = observation[0]
-            x[self.observation_dim : -2] = task[0]
-            x[-2] = fraction[0, 0]
-            last = len(self._selector_weights) - 1
-            for index, (weight, hidden) in enumerate(zip(self._selector_weights, self._selector_hidden, strict=True)):
-                out = hidden[:-1]
-                np.dot(x, weight, out=out)
-                if index < last:
-                    np.maximum(out, 0.0, out=out)
-                x = hidden
+            weights, x, hidden = self._ms
+            self._write_selector_input(x, fraction)
+            out = self._run_mlp(weights, x, hidden)
             indices = np.argpartition(out, self.total_modules - k)[self.total_modules - k :]
         mask = np.zeros(self.total_modules, dtype=bool)
         mask[indices] = True
         return mask
+
+    def _budget(self, k: int) -> tuple[int, np.float32]:
+        """K as an int, checked to lie in 1..N, and the selectors' K / N input."""
+        k = check_budget(k, self.total_modules)
+        return k, np.float32(k) / np.float32(self.total_modules)
+
+    def _numpy_mlp(self, manifest: dict, prefix: str, inputs: int) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+        """An exported MLP's stacked ``[W; b]`` weights, its input buffer (``inputs`` values and the 1) and its layers'."""
+        weights = [
+            np.vstack([self._arrays[f"{prefix}{i}.w"], self._arrays[f"{prefix}{i}.b"][None]])
+            for i in range(layer_count(manifest, prefix))
+        ]
+        if weights[0].shape[0] != inputs + 1:
+            raise ValueError(f"{self.folder}: {prefix}0.w has {weights[0].shape[0] - 1} inputs, expected {inputs}")
+        return weights, np.ones(inputs + 1, np.float32), [np.ones(weight.shape[1] + 1, np.float32) for weight in weights]
+
+    def _write_selector_input(self, x: np.ndarray, fraction: np.float32) -> None:
+        """The (state, task, K / N) head of a selector's input buffer, from the step's input buffers."""
+        x[: self.observation_dim] = self._observation_buffer[0]
+        x[self.observation_dim : self.observation_dim + self.num_tasks] = self._task_buffer[0]
+        x[self.observation_dim + self.num_tasks] = fraction
+
+    @staticmethod
+    def _run_mlp(weights: list[np.ndarray], x: np.ndarray, hidden: list[np.ndarray]) -> np.ndarray:
+        """The MLP (ReLUs between its layers) on the input buffer ``x``, in place; returns the output (a view)."""
+        last = len(weights) - 1
+        for index, (weight, buffer) in enumerate(zip(weights, hidden, strict=True)):
+            out = buffer[:-1]
+            np.dot(x, weight, out=out)
+            if index < last:
+                np.maximum(out, 0.0, out=out)
+            x = buffer
+        return out
+
+    def select_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        pi_ims's greedy mask (MoDeC-I): K picks, each the most likely module not chosen yet given the picks so far
+        (eq. 5), as ``IterativeModuleSelector.select(deterministic=True)``.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: (N,) bool mask with exactly K ones
+        """
+        self._write_inputs(observation, task)
+        return self._select_iterative(k)
+
+    def _select_iterative(self, k: int) -> np.ndarray:
+        """pi_ims's greedy mask, for the inputs in the buffers."""
+        if self._ims is None:
+            raise ValueError(f"{self.folder} holds no pi_ims weights (ims0.w ...): export the model again")
+        k, fraction = self._budget(k)
+        weights, x, hidden = self._ims
+        self._write_selector_input(x, fraction)
+        chosen = x[-1 - self.total_modules : -1]  # m_{0:i-1}, the last inputs before the bias's 1
+        chosen[:] = 0.0
+        for _ in range(k):
+            logits = self._run_mlp(weights, x, hidden)
+            pick = int(np.argmax(np.where(chosen > 0.5, -np.inf, logits)))
+            chosen[pick] = 1.0
+        return chosen > 0.5
+
+    def act_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        MoDeC-I's deployed pass: pi_ims's K sequential picks, then the actor with only those modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
+            returns with the ``"ims"`` selector
+        """
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select_iterative(k))
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """
@@ -148,8 +225,8 @@ class ModularRuntime(MaskedActorRuntime):
         :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
             returns with the ``"ms"`` selector
         """
-        observation, task = self._inputs(observation, task)
-        return self._run_actor(observation, task, self._select(observation, task, k))
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select(k))
 
     def __repr__(self) -> str:
         return (
