@@ -7,10 +7,19 @@ import pytest
 
 from sb3_modec import MoDeC, make_modec_env
 from sb3_modec.devices import Device, PassCost
-from sb3_modec.devices.calibration import fit_percentile_adapter, latency_targets, quantile_bound_rank, spread_factor
+from sb3_modec.devices.adapter import DeviceAdapter
+from sb3_modec.devices.calibration import (
+    RoundRobinAdapter,
+    bound_sample_count,
+    fit_percentile_adapter,
+    latency_targets,
+    quantile_bound_rank,
+    spread_factor,
+)
 from sb3_modec.evaluation import Method
-from sb3_modec.evaluation.methods import calibrate_method, env_action
+from sb3_modec.evaluation.methods import EVAL_QUANTILE, EVAL_SAMPLES_PER_K, calibrate_method
 from sb3_modec.evaluation.states import rollout_states
+from sb3_modec.evaluation.steps import env_action, episode_latency_samples
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 
@@ -98,7 +107,7 @@ def test_calibration_times_every_k_in_its_own_episodes(model):
     calibration = calibrate_method(Method("MoDeC", model.policy, "ms"), device, env, samples_per_k=32)
     assert len(calibration.samples) == 16 * 32
     assert calibration.margin_derived and 0 < calibration.safety_margin <= calibration.adapter.spread - 1
-    timed = device.seen[2 * 16 :]  # after the warmup (2 passes per K on the first state)
+    timed = device.seen[2 * 16 :]  # after the warmup (2 rounds of K = 1..16, in the episodes as well)
     assert [k for k, *_ in timed] == [k for k, _ in calibration.samples] == list(range(1, 17)) * 32  # round-robin
     for k in range(1, 17):
         # 32 steps per K, of different episodes' stages (the toy env's start states repeat across its episodes)
@@ -106,10 +115,10 @@ def test_calibration_times_every_k_in_its_own_episodes(model):
     assert calibration.num_states == len({obs for _, obs, *_ in timed}) > 32
     masks_per_k = [len({mask for k_, _, mask, _ in timed if k_ == k}) for k in range(2, 16)]
     assert max(masks_per_k) > 1  # pi_ms picks different masks on different states: those are what get timed
-    # the states are the env's, stepped with each timed pass's action (K = 1, 2, ... in turn), resets included
+    # the states are the env's, stepped with each pass's action (K = 1, 2, ... in turn), warmup and resets included
     replay = make_modec_env(ENV_ID)
     obs, _ = replay.reset(seed=0)
-    for _, timed_obs, _, action in timed:
+    for _, timed_obs, _, action in device.seen:
         assert obs["observation"].tobytes() == timed_obs
         obs, _, terminated, truncated, _ = replay.step(env_action(model.policy, action))
         if terminated or truncated:
@@ -146,6 +155,22 @@ def test_per_k_targets_where_every_k_has_enough_samples():
     assert many.targets_ms[2] >= 0.99 * np.quantile(by_k[2], 0.99)  # K = 2's own tail is covered
 
 
+def test_bound_sample_count_is_the_fewest_samples_with_their_own_bound():
+    """The evaluation's default samples per K are the fewest whose largest bounds the 99th percentile at 90%
+    confidence, so every device's calibration (simulated ones too) gives each K its own target."""
+    for quantile, confidence in ((0.99, 0.9), (0.99, 0.99), (0.95, 0.9), (0.5, 0.5)):
+        n = bound_sample_count(quantile, confidence)
+        assert quantile_bound_rank(n, quantile, confidence) is not None
+        assert n == 1 or quantile_bound_rank(n - 1, quantile, confidence) is None
+    assert bound_sample_count(0.99, 0.9) == 230 and bound_sample_count(0.99, 0.99) == 459
+    assert EVAL_SAMPLES_PER_K == bound_sample_count(EVAL_QUANTILE)
+    rng = np.random.default_rng(0)
+    samples = [(k, float(latency)) for k in (1, 2) for latency in 1.0 + 0.01 * rng.random(EVAL_SAMPLES_PER_K)]
+    assert latency_targets(samples, EVAL_QUANTILE).model == "per-K"
+    with pytest.raises(ValueError, match="must be in"):
+        bound_sample_count(1.0, 0.9)
+
+
 def test_measured_devices_calibrate_for_a_least_time(model, monkeypatch):
     """A measured (not simulated) device samples whole rounds until DEFAULT_MEASURED_SECONDS have passed; a simulated
     one takes samples_per_k rounds."""
@@ -161,3 +186,61 @@ def test_measured_devices_calibrate_for_a_least_time(model, monkeypatch):
     assert [k for k, _ in slow.samples] == list(range(1, 17)) * (len(slow.samples) // 16)
     with pytest.raises(ValueError, match="min_seconds"):
         calibrate_method(method, measured, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=-1.0)
+
+
+class CountingAdapter(DeviceAdapter):
+    """A fitted adapter that counts its lookups."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fit([(k, 1.0 + 0.05 * k) for k in range(1, 17)], 16)
+        self.predictions = self.checks = 0
+
+    def predict_k(self, budget_ms, on_infeasible="raise"):
+        self.predictions += 1
+        return super().predict_k(budget_ms, on_infeasible)
+
+    def below_minimum(self, budget_ms):
+        self.checks += 1
+        return super().below_minimum(budget_ms)
+
+
+def test_calibration_steps_run_a_cells_lookup_before_each_pass(model):
+    """The calibration's steps are a cell's: each timed pass comes after one lookup (and minimum check) of an adapter
+    fitted for the device, then K = 1..N in turn; the env's budgets are restored afterwards."""
+    lookup, seen = CountingAdapter(), []
+
+    class LookupRecorder(JitterDevice):
+        def latency_ms(self, cost, run_pass):
+            seen.append((cost.k, lookup.predictions, lookup.checks))
+            return super().latency_ms(cost, run_pass)
+
+    env = make_modec_env(ENV_ID)
+    env.set_budget(module_budget=3, time_budget_ms=(1.0, 2.0))
+    method = Method("MoDeC", model.policy, "ms")
+    samples, num_states = episode_latency_samples(method, LookupRecorder(), env, 3, warmup=1, lookup=lookup)
+    assert [k for k, _ in samples] == list(range(1, 17)) * 3 and num_states > 1
+    assert [k for k, *_ in seen] == list(range(1, 17)) * 4  # the warmup round, then the samples' rounds
+    # before every timed pass: one lookup and two minimum checks (the cell's own and predict_k's), as in a cell
+    assert [(p, c) for _, p, c in seen[16:]] == [(i, 2 * i) for i in range(1, 49)]
+    assert env.module_budget == 3 and env.time_budget_bounds == (1.0, 2.0)
+    assert model.policy.device_adapter is None  # the method's own adapter (none) is back
+    # without one given, the lookup's adapter is fitted on the warmup rounds (which need >= 1)
+    device = JitterDevice()
+    samples, _ = episode_latency_samples(method, device, make_modec_env(ENV_ID), 2)
+    assert len(device.seen) == 16 * 4 and len(samples) == 32
+    with pytest.raises(ValueError, match="warmup must be >= 1 round"):
+        episode_latency_samples(method, device, make_modec_env(ENV_ID), 2, warmup=0)
+
+
+def test_round_robin_adapter_gives_each_k_in_turn():
+    adapter = RoundRobinAdapter(4, [1, 3])
+    assert [adapter.predict_k(0.5) for _ in range(3)] == [1, 3, 1] and adapter.last_k == 1
+    assert adapter.predict_k(np.array([0.1, 9.0])).tolist() == [3, 3]
+    assert not adapter.below_minimum(0.0) and adapter.below_minimum(np.zeros(2)).shape == (2,)
+    with pytest.raises(RuntimeError, match="no K given yet"):
+        _ = RoundRobinAdapter(4, [2]).last_k
+    with pytest.raises(ValueError, match=r"the Ks to give must lie in 1..4"):
+        RoundRobinAdapter(4, [0, 5])
+    with pytest.raises(ValueError, match="fitted for N=16, not 4"):
+        RoundRobinAdapter(4, [1], lookup=CountingAdapter())

@@ -230,11 +230,13 @@ def test_budget_below_minimum(model):
     assert results.cell("orin (simulated)", 5.0, "MoDeC").violations == 0
     # a budget only some methods can meet: the others get an empty ("-") cell
     methods = modec_methods(model.policy, selectors=["random", "ims"])
+    th.manual_seed(0)  # the random modules' masks come from torch's RNG: both calls calibrate on the same draws
     results = evaluate_constrained(methods, [KernelDevice()], **kwargs)
     minima = {c.method: c.adapter.min_budget_ms for c in results.calibrations}
     cheap, dear = sorted(minima, key=minima.get)
     assert minima[cheap] < minima[dear]
     budget = round((minima[cheap] + minima[dear]) / 2, 4)
+    th.manual_seed(0)
     results = evaluate_constrained(methods, [KernelDevice()], budgets=[budget], **kwargs)
     assert results.cell("kernels (simulated)", budget, cheap).episodes is not None
     skipped = results.cell("kernels (simulated)", budget, dear)
@@ -317,7 +319,11 @@ def test_cli_evaluate_and_calibrate(model, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| orin (simulated) | 2.5 ms |" in printed and "tiny (full net): Violation" in printed
     assert "| walk 2.4-3 ms |" in printed
-    data = json.loads((output / "results.json").read_text())
+    text = (output / "results.json").read_text()
+    data = json.loads(text)
+    assert "\n" not in text  # compact: a host calibration holds hundreds of thousands of samples
+    latencies = [latency for calibration in data["calibrations"] for _, latency in calibration["samples"]]
+    assert latencies and all(latency == round(latency, 6) for latency in latencies)
     assert data["settings"]["online_adapter"] == {} and data["settings"]["num_states"] == 4
     assert data["settings"]["env_kwargs"] == {"goal_radius": 0.2}
     assert {c["online_adapter"] for c in data["cells"] if c["method"] == "tiny" and c["episodes"]} == {True}

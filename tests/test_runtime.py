@@ -83,6 +83,46 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
     )
 
 
+def test_iterative_selector_matches_predict_with_ims(model, exported, tmp_path, monkeypatch):
+    """MoDeC-I on the runtime: pi_ims's K greedy picks in numpy are the eager selector's, and the action is predict's
+    with the "ims" selector; an export without pi_ims's weights says so."""
+    import torch as th
+
+    from sb3_modec.runtime import export as export_module
+
+    runtime = ModularRuntime(exported)
+    model.policy.set_selector("ims")
+    try:
+        for obs in env_observations(24, seed=3):
+            k = int(obs["budget"][0])
+            tensors = {key: th.as_tensor(value).unsqueeze(0) for key, value in obs.items()}
+            with th.no_grad():
+                eager = model.policy.ims_selector.select(tensors["observation"], tensors["task"], th.tensor([k]))[0][0]
+            mask = runtime.select_iterative(obs["observation"], obs["task"], k)
+            np.testing.assert_array_equal(mask, eager.numpy() > 0.5)
+            expected = model.predict(obs, deterministic=True)[0]
+            np.testing.assert_allclose(runtime.act_iterative(obs["observation"], obs["task"], k), expected, atol=1e-5)
+        assert check_runtime(model.policy, runtime, 8, selector="ims") < 1e-5
+    finally:
+        model.policy.set_selector("ms")
+    with pytest.raises(ValueError, match=r"K must be in 1..16, got 17"):
+        runtime.select_iterative(obs["observation"], obs["task"], 17)
+    with pytest.raises(ValueError, match="selector must be 'ms' or 'ims'"):
+        check_runtime(model.policy, runtime, 1, selector="full")
+
+    def without_ims(policy):  # the layout of an export written before pi_ims was exported
+        arrays = original(policy).arrays
+        return export_module.WeightLayout({name: array for name, array in arrays.items() if not name.startswith("ims")})
+
+    original = export_module.weight_layout
+    monkeypatch.setattr(export_module, "weight_layout", without_ims)
+    export_runtime(model.policy, tmp_path / "old", num_states=2, max_masks=1, check=0)
+    old = ModularRuntime(tmp_path / "old", masks=[])
+    assert old.act(obs["observation"], obs["task"], 2).shape == expected.shape  # pi_ms still runs
+    with pytest.raises(ValueError, match="no pi_ims weights"):
+        old.act_iterative(obs["observation"], obs["task"], 2)
+
+
 def test_every_k_and_layer_pattern_matches(model, exported):
     """Bypassed layers, full layers, partial layers: one mask of each K (selected at random), exactly as predict."""
     runtime = ModularRuntime(exported, masks=[])
@@ -149,10 +189,19 @@ def test_bad_folders_and_inputs(exported, tmp_path):
     obs = env_observations(1)[0]
     with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
         runtime.act(obs["observation"], obs["task"], 0)
-    with pytest.raises(ValueError, match="selects no module"):
-        runtime.run_actor(obs["observation"], obs["task"], np.zeros(16))
-    with pytest.raises(ValueError, match="shape"):
-        runtime.run_actor(obs["observation"], obs["task"], np.ones(8))
+    for dtype in (float, bool):  # a bool (N,) mask is looked up first, checked when it has no session
+        with pytest.raises(ValueError, match="selects no module"):
+            runtime.run_actor(obs["observation"], obs["task"], np.zeros(16, dtype))
+        with pytest.raises(ValueError, match="shape"):
+            runtime.run_actor(obs["observation"], obs["task"], np.ones(8, dtype))
+    with pytest.raises(ValueError, match="0 or 1"):
+        runtime.run_actor(obs["observation"], obs["task"], np.full(16, 0.5))
+    mask = np.arange(16) % 3 == 0
+    runtime.prepare([mask])
+    expected = runtime.run_actor(obs["observation"], obs["task"], mask)
+    for given in (mask.astype(np.float32), mask.tolist()):  # every form of a prepared mask runs its session
+        assert np.array_equal(runtime.run_actor(obs["observation"], obs["task"], given), expected)
+    assert runtime.misses == 0
     with pytest.raises(ValueError, match="expected one observation"):
         runtime.act(np.zeros(3), obs["task"], 4)
     other = tmp_path / "other"
@@ -300,10 +349,11 @@ def test_host_onnx_device_times_the_runtime_pass(model):
                 np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
     runtime = policy_runtime(model.policy)
     assert runtime is policy_runtime(model.policy)  # exported once per policy
-    calibration = calibrate_method(
-        Method("MoDeC", model.policy, "ms"), device, make_modec_env(ENV_ID), samples_per_k=1, min_seconds=0
-    )
-    assert calibration.device == "host-onnx" and len(calibration.samples) >= 16
+    for selector in ("ms", "ims", "random"):  # each step looks the adapter up once (the calibration checks it)
+        calibration = calibrate_method(
+            Method("MoDeC", model.policy, selector), device, make_modec_env(ENV_ID), samples_per_k=1, min_seconds=0
+        )
+        assert calibration.device == "host-onnx" and [k for k, _ in calibration.samples] == list(range(1, 17))
 
 
 def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_path):
@@ -363,3 +413,47 @@ def test_cells_count_the_steps_on_the_generic_graph(model):
         [without_sessions, simulated],
     )  # fmt: skip
     assert f"| {without_sessions.steps} |" in details_table(results) and "| - |" in details_table(results)
+
+
+def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(model):
+    """A calibration pass that found no session for its mask ran the generic graph: the session is built after the
+    timed call (nothing extra runs before a timed pass) and the pass is timed again, so each sample is the pass later
+    steps run; a cell's step is not timed again."""
+    from sb3_modec.devices import Device, load_device
+    from sb3_modec.evaluation import run_cell
+    from sb3_modec.evaluation.methods import Method, calibrate_method
+    from sb3_modec.evaluation.runtime_pass import policy_runtime
+
+    class MissRecorder(Device):
+        def __init__(self) -> None:
+            super().__init__(name="host-onnx", simulated=False)
+            self.inner, self.runs_runtime, self.threads, self.missed = load_device("host:onnx"), True, 1, []
+
+        @property
+        def description(self) -> str:
+            return self.inner.description
+
+        def latency_ms(self, cost, run_pass):
+            before = run_pass.runtime.misses
+            latency = self.inner.latency_ms(cost, run_pass)
+            self.missed.append(run_pass.runtime.misses > before)
+            return latency
+
+    method, device = Method("MoDeC", model.policy, "ms"), MissRecorder()
+    runtime = policy_runtime(model.policy)
+    sessions = dict(runtime._sessions)
+    runtime._sessions.clear()
+    try:
+        calibration = calibrate_method(method, device, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=0)
+        built = len(runtime._sessions)
+        assert built > 0 and sum(device.missed) == built  # one generic pass per mask met, then its session
+        assert len(device.missed) == 16 * (2 + 2) + built  # warmup and sample rounds, plus one retiming per build
+        assert all(not device.missed[i + 1] for i, missed in enumerate(device.missed) if missed)  # retimed on it
+        assert len(calibration.samples) == 32
+        runtime._sessions.clear()
+        device.missed = []
+        cell = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
+        assert cell.generic_steps == cell.steps == len(device.missed) and not runtime._sessions
+    finally:
+        runtime._sessions.clear()
+        runtime._sessions.update(sessions)
