@@ -1,19 +1,20 @@
-"""Why a cell's steps run slower than the calibration's passes at the same K: the work before the timed call.
+"""Whether the calibration's passes and a cell's steps at the same K take the same time on the host.
 
 Usage::
 
     python benchmarks/calibration_gap.py --model PATH.zip [--device host:onnx] [--blocks 6] [--steps 200]
 
-Three ways of timing the same deployed pass at one K (the adapter's K for a budget just above what K = 1 needs), in
-blocks interleaved in time so that the host's drift (docs/results/host_stability.md) hits them alike:
+Two ways of timing the same deployed pass at one K (the adapter's K for a budget just above what K = 1 needs), in
+blocks interleaved in time so that the host's drift (docs/results/host_stability.md) hits them alike (the
+order of the two ways alternates from block to block):
 
-- ``calibration``: the calibration's own loop (``CalibrationEpisodes`` and ``collect_latency_samples`` at one K);
-- ``calibration + lookup``: the same, with the device adapter's lookup (``below_minimum`` and ``predict_k`` on the
-  cell's budget, untimed) run before each pass, as an evaluation cell runs it when it builds a step;
+- ``calibration``: the calibration's steps (``episode_latency_samples`` at that one K, the calibrated adapter's
+  lookup run before each pass, as the calibration runs its warmup adapter's);
 - ``cell``: an evaluation cell (``run_cell``) at that budget.
 
-Each block's median latency per way; the page gives the medians over blocks and their ratios. Writes
-docs/results/calibration_gap.md (or ``--output``) with the command and the machine's load.
+Both take their steps through ``sb3_modec.evaluation.steps.EpisodeSteps``. Each block's median latency per way;
+the page gives the medians over blocks and their ratio. Writes docs/results/calibration_gap.md (or ``--output``)
+with the command and the machine's load.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ import torch as th
 
 from sb3_modec import MoDeC, make_modec_env
 from sb3_modec.devices import load_device
-from sb3_modec.devices.calibration import collect_latency_samples
 from sb3_modec.evaluation.constrained import run_cell
-from sb3_modec.evaluation.methods import CalibrationEpisodes, Method, calibrate_method
+from sb3_modec.evaluation.methods import Method, calibrate_method
+from sb3_modec.evaluation.steps import episode_latency_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -40,21 +41,7 @@ from benchmarks.online_adapter import SlowedDevice  # noqa: E402  (its log of ev
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "calibration_gap.md"
-WAYS = ("calibration", "calibration + lookup", "cell")
-
-
-class LookupEpisodes(CalibrationEpisodes):
-    """The calibration's episodes, with the adapter's lookup of a cell's step run before each pass (untimed)."""
-
-    def __init__(self, *args, adapter, budget_ms: float, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.adapter, self.budget_ms = adapter, budget_ms
-
-    def next_input(self, run_pass):
-        factory = super().next_input(run_pass)
-        self.adapter.below_minimum(self.budget_ms)
-        self.adapter.predict_k(np.float32(self.budget_ms), on_infeasible="min_k")
-        return factory
+WAYS = ("calibration", "cell")
 
 
 def main() -> None:
@@ -76,16 +63,13 @@ def main() -> None:
     k = int(adapter.predict_k(np.float32(budget)))
     medians: dict[str, list[float]] = {way: [] for way in WAYS}
     for block in range(args.blocks):
-        for way in WAYS:
+        for way in WAYS if block % 2 == 0 else WAYS[::-1]:  # each way first in half of the blocks
             device.log = []
             env = make_modec_env(ENV_ID)
             if way == "cell":
                 run_cell(method, device, env, budget, args.episodes, seed=block, adapter=adapter)  # type: ignore[arg-type]
             else:
-                with method.using():
-                    kwargs = dict(adapter=adapter, budget_ms=budget) if way != "calibration" else {}
-                    episodes = (LookupEpisodes if kwargs else CalibrationEpisodes)(method, device, env, block, **kwargs)
-                    collect_latency_samples(device, episodes.first(), [k], args.steps, 0, next_input=episodes.next_input)
+                episode_latency_samples(method, device, env, args.steps, seed=block, warmup=0, ks=[k], lookup=adapter)
             medians[way].append(float(np.median([latency for _, latency in device.log])))
         print(block, {way: round(values[-1], 4) for way, values in medians.items()}, flush=True)
     overall = {way: float(np.median(values)) for way, values in medians.items()}
@@ -95,9 +79,9 @@ def main() -> None:
         f"Command: `python {shlex.join(sys.argv)}`",
         "",
         f"Device {device.description}; model `{args.model}`; K = {k} (the adapter's K for {budget:.4g} ms). "
-        f"{args.blocks} blocks of each way, interleaved; {args.steps} calibration passes or {args.episodes} cell "
-        f"episodes per block. Load average {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; "
-        f"{(time.time() - start) / 60:.1f} min.",
+        f"{args.blocks} blocks of each way, interleaved (order alternating); {args.steps} calibration passes or "
+        f"{args.episodes} cell episodes per block. Load average {load_start:.1f} at the start, "
+        f"{os.getloadavg()[0]:.1f} at the end; {(time.time() - start) / 60:.1f} min.",
         "",
         "| block | " + " | ".join(f"{way} median (ms)" for way in WAYS) + " |",
         "|---|" + "---:|" * len(WAYS),
@@ -106,6 +90,8 @@ def main() -> None:
         "",
         "Ratios of the medians: "
         + ", ".join(f"{way} / calibration {overall[way] / overall['calibration']:.2f}" for way in WAYS[1:])
+        + f"; median of the blocks' own cell / calibration ratios "
+        f"{np.median(np.array(medians['cell']) / np.array(medians['calibration'])):.2f}"
         + f"; blocks where the cell is slower than the calibration: "
         f"{sum(c > a for a, c in zip(medians['calibration'], medians['cell'], strict=True))} of {args.blocks}.",
     ]

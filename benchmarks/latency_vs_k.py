@@ -5,11 +5,14 @@ Usage: python benchmarks/latency_vs_k.py [--widths 64 256 1024] [--rounds 200] [
 Writes docs/results/latency_vs_k.md (tables, the issue's targets met or missed, the command, what ran beside it).
 
 Every timed call is one batch-1 pass. In every round each column runs all its (K, mask) calls one after the other,
-in a shuffled order of the (K, mask) pairs, as a control loop runs its policy step after step (a mask's session is not
-called twice in a row more often at one K than at another: K = N has one mask); the columns take turns round by round, so
-a change of the machine's load spreads over all of them. (Interleaving every call with the other columns' made each
-one cache-cold: after the eager torch pass, about 1 ms of Python and torch dispatch, the runtime's calls took 1.5-3x
-as long as in a loop of their own.) Each cell is the median over rounds x masks calls.
+in a shuffled order of the (K, mask) pairs, as a control loop runs its policy step after step; the columns take turns
+round by round, so a change of the machine's load spreads over all of them. (Interleaving every call with the other
+columns' made each one cache-cold: after the eager torch pass, about 1 ms of Python and torch dispatch, the runtime's
+calls took 1.5-3x as long as in a loop of their own.) Each K's masks are distinct, so that every mask's session runs
+once per round: K = N has a single mask, and running it once per mask slot (``--masks-per-k`` times a round, as the
+first versions of this script did) kept its session warmer than any other K's, which made K = N look cheaper than
+K = N - 1 (width 64: 65 against 111 us per call in a run of that version; in a loop of their own the two sessions
+took the same time). Each cell is the median over rounds x that K's masks.
 """
 
 from __future__ import annotations
@@ -28,16 +31,20 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import onnxruntime  # noqa: E402
 import torch as th  # noqa: E402
+from onnx import TensorProto, helper  # noqa: E402
 
 from sb3_modec import MoDeC  # noqa: E402
 from sb3_modec.common.wrappers import make_modec_env  # noqa: E402
 from sb3_modec.runtime import ModularRuntime  # noqa: E402
 from sb3_modec.runtime.export import export_runtime  # noqa: E402
+from sb3_modec.runtime.graphs import IR_VERSION, OPSET_VERSION  # noqa: E402
+from sb3_modec.runtime.sessions import ort_value, session_options  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "latency_vs_k.md"
 #: check key -> column title of the summary table
@@ -73,6 +80,54 @@ def floor_call(x: np.ndarray, weights: list[np.ndarray]) -> None:
         x @ weight
 
 
+def distinct(masks: list[np.ndarray]) -> list[np.ndarray]:
+    """The masks without repeats (first occurrence kept): each mask's session then runs once per round."""
+    return list({mask.tobytes(): mask for mask in masks}.values())
+
+
+def gemm_chain(modules: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray, keep_alive: list) -> Callable[[], None]:
+    """
+    The selected modules' ``Gemm``s alone on ONNX Runtime: one session chaining them (``y = y W + b``, batch 1) on
+    the same weights, shared as the runtime shares them (``add_initializer``, no packed copy), bound to buffers as
+    the runtime's sessions are: ONNX Runtime's own floor.
+
+    :param modules: (W (in, out), b (out,)) of each selected module
+    :param x: The (1, in) input
+    :param keep_alive: Receives the ``OrtValue``s, which must outlive the session
+    :return: a closure running the session on the bound buffers
+    """
+    width = x.shape[1]
+    options = session_options()
+    nodes, initializers, output = [], [], "x"
+    for index, (weight, bias) in enumerate(modules):
+        for name, array in ((f"w{index}", weight), (f"b{index}", bias)):
+            initializers.append(helper.make_tensor(name, TensorProto.FLOAT, array.shape, np.zeros(array.size, np.float32)))
+            options.add_initializer(name, ort_value(array, keep_alive))
+        nodes.append(helper.make_node("Gemm", [output, f"w{index}", f"b{index}"], [f"y{index}"]))
+        output = f"y{index}"
+    graph = helper.make_graph(
+        nodes,
+        "gemm_chain",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, width])],
+        [helper.make_tensor_value_info(output, TensorProto.FLOAT, [1, width])],
+        initializers,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET_VERSION)])
+    model.ir_version = IR_VERSION
+    session = onnxruntime.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    binding = session.io_binding()
+    binding.bind_ortvalue_input("x", ort_value(x, keep_alive))
+    result = np.zeros((1, width), np.float32)
+    binding.bind_ortvalue_output(output, ort_value(result, keep_alive))
+    keep_alive.append(session)
+    session.run_with_iobinding(binding)
+    expected = x
+    for weight, bias in modules:
+        expected = expected @ weight + bias
+    assert np.allclose(result, expected, rtol=1e-4, atol=1e-4 * float(np.abs(expected).max())), "the Gemm chain is wrong"
+    return lambda: session.run_with_iobinding(binding)
+
+
 def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     """Medians (us) per K of the runtime's actor, the eager actor, the floor, the deployed pass with pi_ms; FLOPs."""
     env = make_modec_env(ENV_ID, num_modules=16)
@@ -84,7 +139,10 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     obs = {key: th.as_tensor(value).unsqueeze(0) for key, value in raw.items()}
     observation, task = raw["observation"].astype(np.float32)[None], raw["task"].astype(np.float32)[None]
     rng = np.random.default_rng(seed)
-    masks = {k: [np.isin(np.arange(n), rng.choice(n, k, replace=False)) for _ in range(masks_per_k)] for k in range(1, n + 1)}
+    masks = {
+        k: distinct([np.isin(np.arange(n), rng.choice(n, k, replace=False)) for _ in range(masks_per_k)])
+        for k in range(1, n + 1)
+    }
     with tempfile.TemporaryDirectory() as folder:
         export_runtime(policy, folder, num_states=1, max_masks=1, check=0)
         runtime = ModularRuntime(folder, masks=[])
@@ -100,8 +158,18 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
         modules = [
             net.module_weights[layer][j].detach().numpy() for layer in range(net.num_layers) for j in range(net.num_modules)
         ]
+        biases = [
+            net.module_biases[layer][j].detach().numpy() for layer in range(net.num_layers) for j in range(net.num_modules)
+        ]
         x = np.random.default_rng(seed).standard_normal((1, width)).astype(np.float32)
-        columns = ("runtime", "prepacked", "eager", "floor", "deployed")
+        keep_alive: list = []
+        sessions = {k: [runtime.session(mask) for mask in masks[k]] for k in masks}
+        chains = {
+            k: [gemm_chain([(modules[i], biases[i]) for i in np.flatnonzero(mask)], x, keep_alive) for mask in masks[k]]
+            for k in masks
+        }
+        runtime.run_actor(observation, task, masks[1][0])  # fills the bound input buffers the sessions read
+        columns = ("runtime", "session", "prepacked", "eager", "gemms", "floor", "deployed")
         timings = {column: {k: [] for k in masks} for column in columns}
         full_timings: list[float] = []
         torch_masks = {k: [th.as_tensor(mask, dtype=th.float32) for mask in masks[k]] for k in masks}
@@ -109,6 +177,8 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
         with th.inference_mode():
             calls = {
                 "runtime": lambda k, index: runtime.run_actor(observation, task, masks[k][index]),
+                "session": lambda k, index: sessions[k][index].run(),
+                "gemms": lambda k, index: chains[k][index](),
                 "eager": lambda k, index: actor(obs, deterministic=True, mask=torch_masks[k][index]),
                 "floor": lambda k, index: floor_call(x, floor_weights[k][index]),
                 "deployed": lambda k, index: runtime.act(observation, task, k),  # pi_ms + the actor on its mask
@@ -157,20 +227,23 @@ def monotone(values: dict[int, float], tolerance: float = 1.05) -> tuple[bool, l
 def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
     medians, flops, n = result["medians"], result["flops"], result["n"]
     quarter = n // 4
-    runtime, eager, floor, deployed = (medians[c] for c in ("runtime", "eager", "floor", "deployed"))
+    runtime, session, gemms = (medians[c] for c in ("runtime", "session", "gemms"))
+    eager, floor, deployed = (medians[c] for c in ("eager", "floor", "deployed"))
     prepacked = medians.get("prepacked") or {}
     lines = [
         f"## module width {width}",
         "",
-        "| K | runtime (us) | runtime / K=N | prepacked runtime (us) | eager torch (us) | floor (us) | runtime / floor | "
-        "FLOPs (MACs) | FLOPs / K=N | deployed pass with pi_ms (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| K | runtime (us) | runtime / K=N | session alone (us) | prepacked runtime (us) | eager torch (us) | "
+        "ONNX Runtime Gemms alone (us) | floor (us) | runtime / floor | FLOPs (MACs) | FLOPs / K=N | "
+        "deployed pass with pi_ms (us) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k in sorted(runtime):
         packed = f"{prepacked[k]:.1f}" if k in prepacked else "-"
         lines.append(
-            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {packed} | {eager[k]:.1f} | {floor[k]:.1f} | "
-            f"{runtime[k] / floor[k]:.2f} | {flops[k]:.0f} | {flops[k] / flops[n]:.2f} | {deployed[k]:.1f} |"
+            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {session[k]:.1f} | {packed} | {eager[k]:.1f} | "
+            f"{gemms[k]:.1f} | {floor[k]:.1f} | {runtime[k] / floor[k]:.2f} | {flops[k]:.0f} | {flops[k] / flops[n]:.2f} | "
+            f"{deployed[k]:.1f} |"
         )
     flops_ratio, latency_ratio = flops[quarter] / flops[n], runtime[quarter] / runtime[n]
     runtime_monotone, runtime_bad = monotone(runtime)
@@ -212,6 +285,11 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
         f"selector, its own session): {result['full_deployed']:.1f} us; speed-up {speedup:.2f}x.",
         f"- selector alone (pi_ms's scores and top-K, K = N/4): numpy {result['selectors']['numpy']:.1f} us, ONNX Runtime "
         f"session {result['selectors']['onnx']:.1f} us.",
+        f"- at K = N, of the runtime's {runtime[n]:.1f} us: the Python call around the session (input checks and copies) "
+        f"{runtime[n] - session[n]:.1f} us, the session's nodes other than the module Gemms (state encoding, routing, "
+        f"mixing, action head) {session[n] - gemms[n]:.1f} us, the module Gemms {gemms[n]:.1f} us "
+        f"({gemms[n] / floor[n]:.2f} x the numpy floor); the session alone is {session[n] / floor[n]:.2f} x the floor, "
+        f"its Gemms alone at K = N/4 {gemms[quarter] / gemms[n]:.2f} of K = N's.",
         f"- where the runtime's time goes: a fixed part of about {runtime[1] - floor[1]:.0f} us (runtime(K=1) - floor(K=1): "
         f"f(s), the module's mixing, the action head and the session call: K = 1 runs no routing), then "
         f"{(runtime[n] - runtime[1]) / (n - 1):.1f} us per added module against the floor's "
@@ -225,7 +303,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--widths", type=int, nargs="+", default=[64, 256, 1024])
     parser.add_argument("--rounds", type=int, default=200, help="timed rounds (each: every K, every mask, every column)")
-    parser.add_argument("--masks-per-k", type=int, default=4, help="random masks per K")
+    parser.add_argument("--masks-per-k", type=int, default=4, help="random masks drawn per K (repeats are dropped)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
@@ -264,14 +342,17 @@ def main() -> None:
         f"- **prepacked runtime** (widths <= {PREPACKED_MAX_WIDTH}): the same with `ModularRuntime(prepack=True)`, ONNX "
         "Runtime's packed copy of each session's weights (faster `Gemm`s, but one copy of its modules per session);",
         "- **eager torch**: `MoDeCActor(obs, deterministic=True, mask=mask)` (the training / `predict` path);",
+        "- **session alone**: the runtime's session for the mask run on its bound buffers (`ModularRuntime.session(mask)"
+        ".run()`), without `run_actor`'s input checks and copies;",
+        "- **ONNX Runtime Gemms alone**: the selected modules' `Gemm`s and nothing else, chained in one ONNX Runtime "
+        "session on the same shared weights, bound to buffers (ONNX Runtime's own floor);",
         "- **floor**: the selected modules' matmuls alone, one numpy `x @ W` per module on the same weights, batch 1;",
-        "- **deployed pass with pi_ms**: `ModularRuntime.act`: pi_ms's scores (its own session), the top-K in numpy, "
-        "then the actor on that mask (the whole step a board runs; pi_ms untrained, its mask on one env state).",
+        "- **deployed pass with pi_ms**: `ModularRuntime.act`: pi_ms's scores and the top-K in numpy, then the actor on "
+        "that mask (the whole step a board runs; pi_ms untrained, its mask on one env state).",
         "",
-        f"{args.masks_per_k} random masks per K; each cell is the median of {args.rounds} rounds x {args.masks_per_k} "
-        "masks; in every round each column runs all its calls in a row (in a shuffled order of the (K, mask) "
-        "pairs), as a control loop "
-        "runs its policy, and the columns take turns.",
+        f"{args.masks_per_k} random masks drawn per K, repeats dropped (K = N: one mask); each cell is the median of "
+        f"{args.rounds} rounds x that K's masks; in every round each column runs all its calls in a row (in a shuffled "
+        "order of the (K, mask) pairs, each mask once), as a control loop runs its policy, and the columns take turns.",
         "",
         "Targets (for the deployment runtime): latency(K = N/4) <= 1.3 x (FLOPs ratio) x latency(K = N) at widths 256 "
         "and 1024; the median monotone in K (each K's at most 1.05 x the next K's); latency(K = N) <= 1.5 x the floor at "
