@@ -10,12 +10,10 @@
 # Intermediate targets would add a training per seed each and little information on this env, which does not need
 # capacity (every baseline configuration reached 100% success in baselines_toy.md).
 env: sb3_modec/ToyReach-v0
-# 4000 env steps (half the toy entry's 8000), MoDeC's phases scaled alike (5/8 pre-training, 2/8 joint, 1/8
-# distillation): 21 trainings at 8000 steps did not fit one 3-hour session on the 2-core machine (about 30 min each
-# with the rest of the session beside them); at 4000 steps the toy policies reach about 95% rollout success.
-# MoDeC's evaluated success at 4000 steps is far lower (15-34% per row over 3 seeds, task-reading encoder; the baselines 28-96%):
-# see docs/results/comparison_toy.md; the toy entries' 8000 steps are the fair setting when the machine affords them.
-n_timesteps: 4000
+# 8000 env steps, the toy zoo entries' (MoDeC's phases from zoo_configs/modec.yml: 5000 / 2000 / 1000). An earlier
+# run at 4000 steps (half the phases) left MoDeC at 15-34% evaluated success: see docs/results/comparison_toy.md's
+# history. 21 trainings at 8000 steps take about an hour on the 2-core machine with nothing beside them.
+n_timesteps: 8000
 seeds: [0, 1, 2]
 devices: [orin, xavier_nx, nano, nano_cpu]  # simulated
 budgets: derived
@@ -26,7 +24,6 @@ methods:
   MoDeC:
     algo: modec
     config: ../zoo_configs/modec.yml
-    hyperparams: {pretrain_steps: 2500, joint_steps: 1000, distill_steps: 500}
   DS-Net: {algo: dsnet, config: ../zoo_configs/dsnet.yml}
   RL-AA: {algo: rlaa, config: ../zoo_configs/rlaa.yml}
   D2NN: {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}

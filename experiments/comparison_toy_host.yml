@@ -4,7 +4,7 @@
 # python -m sb3_modec compare experiments/comparison_toy_host.yml --output comparisons/comparison_toy
 # The condition grids are comparison_toy.yml's (see the reasons there).
 env: sb3_modec/ToyReach-v0
-n_timesteps: 4000
+n_timesteps: 8000
 seeds: [0, 1, 2]
 devices: [host:onnx]  # measured
 budgets: derived
@@ -15,7 +15,6 @@ methods:
   MoDeC:
     algo: modec
     config: ../zoo_configs/modec.yml
-    hyperparams: {pretrain_steps: 2500, joint_steps: 1000, distill_steps: 500}
   DS-Net: {algo: dsnet, config: ../zoo_configs/dsnet.yml}
   RL-AA: {algo: rlaa, config: ../zoo_configs/rlaa.yml}
   D2NN: {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}
