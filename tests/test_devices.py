@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import math
 import time
 from itertools import pairwise
 
@@ -48,6 +49,20 @@ def test_simulated_reproducible_under_seed():
     assert draws(3) == draws(3)
     assert draws(3) != draws(4)
     assert len(set(draws(3))) > 1  # jitter is on
+
+
+def test_boards_with_one_seed_draw_independent_jitter():
+    # every board of an evaluation gets the same seed: their jitter streams must still differ (a shared stream made
+    # every board slow at the same steps), while each board stays reproducible
+    orin, xavier = load_device("orin", seed=0), load_device("xavier_nx", seed=0)
+    assert orin.profile.jitter_sigma > 0 and xavier.profile.jitter_sigma > 0
+
+    def log_jitter(device):
+        return [math.log(device.latency_ms(COST, no_op) / device.expected_latency_ms(COST)) for _ in range(200)]
+
+    orin_jitter, xavier_jitter = log_jitter(orin), log_jitter(xavier)
+    assert abs(np.corrcoef(orin_jitter, xavier_jitter)[0, 1]) < 0.3
+    assert log_jitter(load_device("orin", seed=0)) == orin_jitter
 
 
 def test_simulated_latency_increases_with_flops_and_kernels():

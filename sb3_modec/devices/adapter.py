@@ -57,6 +57,7 @@ class DeviceAdapter:
     predict a K for a budget below that K's measured need. Conversely, a budget that every calibrated target fits
     runs K = N: the calibration measured that every K meets it, while the fit, which follows the lower envelope of
     targets that are not monotone in K (eq. 13's penalty), can stay below N at the top of its range and waste it.
+    Without targets (pi_da alone), the same holds for a budget at or above every calibrated latency.
 
     Budgets below what K = 1 needs (:attr:`min_budget_ms`): with ``on_infeasible="raise"`` (default)
     :meth:`predict_k` raises a ``ValueError`` naming the budget and the minimum; with ``on_infeasible="min_k"``
@@ -239,6 +240,9 @@ class DeviceAdapter:
             cap = np.where(fits, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
             k = np.minimum(k, cap)
             k = np.where(fits.all(axis=1).reshape(budgets.shape), self.num_modules, k)  # every K measured to fit
+        else:  # every calibrated latency fits
+            assert self.latency_range_ms is not None
+            k = np.where(budgets >= self.latency_range_ms[1], self.num_modules, k)
         k = np.where(below, 1, k)
         return int(k) if k.ndim == 0 else k
 

@@ -2,9 +2,25 @@
 
 from __future__ import annotations
 
+import zlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
+
+
+def device_rng(seed: int, name: str) -> np.random.Generator:
+    """
+    The random stream of a device's jitter or draws: seeded by ``seed`` *and* the device's name, so that devices
+    built with the same seed (every board of one evaluation) draw independent streams instead of one stream whose
+    jitter would rise and fall on every board at the same steps. The name enters as its CRC-32, which, unlike
+    Python's ``hash``, is the same in every process.
+
+    :param seed: The evaluation's seed
+    :param name: The device's name
+    """
+    return np.random.default_rng([seed, zlib.crc32(name.encode())])
 
 
 @dataclass(frozen=True)

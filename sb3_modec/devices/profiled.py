@@ -9,7 +9,7 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from sb3_modec.common.json_files import read_json_file, write_json_file
-from sb3_modec.devices.base import Device, PassCost
+from sb3_modec.devices.base import Device, PassCost, device_rng
 
 #: Identifies the JSON files written by :meth:`ProfiledDevice.save`.
 SAMPLES_FORMAT = "sb3-modec-latency-samples"
@@ -48,7 +48,7 @@ class ProfiledDevice(Device):
     :param samples: (K, latency_ms) pairs
     :param simulated: whether the samples came from a simulated device
     :param metadata: free-form JSON-serialisable information (board, software versions, command, date, ...)
-    :param seed: seed of the draws
+    :param seed: seed of the draws (with the device's name: :func:`~sb3_modec.devices.base.device_rng`)
     """
 
     def __init__(
@@ -63,7 +63,7 @@ class ProfiledDevice(Device):
         self.samples = validate_samples(samples)
         self.metadata = dict(metadata or {})
         self.seed = seed
-        self._rng = np.random.default_rng(seed)
+        self._rng = device_rng(seed, name)
         self._by_k: dict[int, np.ndarray] = {}
         for k in sorted({k for k, _ in self.samples}):
             self._by_k[k] = np.array([latency for k_, latency in self.samples if k_ == k])
@@ -113,7 +113,7 @@ class ProfiledDevice(Device):
         Read a profiled device from a JSON file written by :meth:`save`.
 
         :param path: path of the JSON file
-        :param seed: seed of the draws
+        :param seed: seed of the draws (with the device's name: :func:`~sb3_modec.devices.base.device_rng`)
         :return: the profiled device
         """
         data = read_json_file(path, SAMPLES_FORMAT, SAMPLES_FORMAT_VERSION, "latency-samples")

@@ -8,10 +8,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Union
 
-import numpy as np
 import yaml
 
-from sb3_modec.devices.base import Device, PassCost
+from sb3_modec.devices.base import Device, PassCost, device_rng
 
 EXECUTION_MODES = ("gpu", "cpu")
 
@@ -114,14 +113,14 @@ class SimulatedDevice(Device):
     construction, so the same seed and the same sequence of calls give the same latencies.
 
     :param profile: the device profile
-    :param seed: seed of the jitter
+    :param seed: seed of the jitter (with the profile's name: :func:`~sb3_modec.devices.base.device_rng`)
     """
 
     def __init__(self, profile: DeviceProfile, seed: int = 0) -> None:
         super().__init__(name=profile.name, simulated=True)
         self.profile = profile
         self.seed = seed
-        self._rng = np.random.default_rng(seed)
+        self._rng = device_rng(seed, profile.name)
 
     @property
     def description(self) -> str:
