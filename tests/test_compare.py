@@ -12,11 +12,12 @@ pytest.importorskip("ray")
 
 import sb3_modec.compare.aggregate as aggregate_module
 import sb3_modec.compare.runner as runner_module
+from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, reference_wins, uncontested_rows
 from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, TrialOutcome, run_fields, trial_specs
 from sb3_modec.devices import load_device
-from sb3_modec.evaluation.episodes import EpisodeStats
+from sb3_modec.evaluation.episodes import EpisodeStats, UniformRandomPolicy, evaluate_episodes
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
 
 ZOO_CONFIGS = Path(__file__).parents[1] / "zoo_configs"
@@ -70,6 +71,11 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert len(results["aggregated"]) == 2 * 3  # 2 budgets x 3 methods on one device
     assert set(results["per_seed"]) == {"0"}
     assert list(output.glob("success_vs_budget_*.png"))
+    # the random-action floor: the cells' episode count, reproducible from the evaluation seed
+    env = make_modec_env("sb3_modec/ToyReach-v0")
+    expected = evaluate_episodes(UniformRandomPolicy(env.action_space, seed=0), env, 2, seed=0)
+    assert results["random_policy"]["successes"] == expected.successes.tolist()
+    assert f"Uniform random actions, 2 episodes from the cells' first-reset seed: {100 * expected.success_rate:.1f}" in report
     # D2NN is one per-condition method over the seed's two models: each cell ran one of them, or none fits
     (seed,) = results["per_seed"].values()
     assert {c["target_budget"] for c in seed["calibrations"] if c["method"] == "D2NN"} == {8, 16}

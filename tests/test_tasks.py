@@ -10,7 +10,7 @@ from sb3_modec.devices import load_device
 from sb3_modec.envs.multi_task import MultiTaskEnv, single_task_arguments
 from sb3_modec.envs.toy_reach import ToyReachEnv
 from sb3_modec.evaluation import Method, run_cell
-from sb3_modec.evaluation.episodes import evaluate_episodes
+from sb3_modec.evaluation.episodes import UniformRandomPolicy, evaluate_episodes
 
 
 @pytest.mark.parametrize("sampling", ["round_robin", "random"])
@@ -64,6 +64,23 @@ def test_seeded_evaluation_covers_the_tasks():
     recorder = TaskRecorder(gym.make("sb3_modec/ToyReach-v0", num_tasks=4, max_episode_steps=5))
     evaluate_episodes(ZeroPolicy(), make_modec_env(recorder), n_episodes=8, seed=3)
     assert sorted(recorder.tasks[:8]) == [0, 0, 1, 1, 2, 2, 3, 3]
+
+
+def test_uniform_random_policy_draws_its_own_seeded_stream():
+    env = make_modec_env("sb3_modec/ToyReach-v0")
+    obs, _ = env.reset(seed=0)
+
+    def draws(seed):
+        policy = UniformRandomPolicy(env.action_space, seed=seed)
+        return np.array([policy.predict(obs)[0] for _ in range(20)])
+
+    env.action_space.seed(5)
+    reference = [env.action_space.sample() for _ in range(2)]
+    env.action_space.seed(5)
+    first = env.action_space.sample()
+    assert np.array_equal(draws(1), draws(1)) and not np.allclose(draws(1), draws(2))
+    assert np.all(np.abs(draws(1)) <= 1) and draws(1).std() > 0.3  # uniform over [-1, 1], not a constant
+    assert np.array_equal([first, env.action_space.sample()], reference)  # the env's own stream is untouched
 
 
 def test_multi_task_env_skeleton():

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -33,6 +34,31 @@ class EpisodeStats:
     @property
     def mean_return(self) -> float:
         return float(self.returns.mean())
+
+
+class UniformRandomPolicy:
+    """
+    The reference a trained policy must clearly beat: actions drawn uniformly from the action space whatever the
+    observation, with SB3's ``predict`` signature so that :func:`evaluate_episodes` runs it as it runs a model. A
+    table of budgeted methods means something only where their success is clearly above this one's.
+
+    :param action_space: The env's action space (copied: the draws have their own seeded stream, not the env's)
+    :param seed: Seed of the draws
+    """
+
+    def __init__(self, action_space: gym.Space, seed: int = 0) -> None:
+        self.action_space = copy.deepcopy(action_space)
+        self.action_space.seed(seed)
+
+    def predict(
+        self,
+        observation: Any,
+        state: Optional[tuple[np.ndarray, ...]] = None,
+        episode_start: Optional[np.ndarray] = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Optional[tuple[np.ndarray, ...]]]:
+        """A uniform random action (``observation`` and ``deterministic`` are ignored)."""
+        return self.action_space.sample(), state
 
 
 def episode_success(info: dict[str, Any]) -> float:
