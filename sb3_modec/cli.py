@@ -40,7 +40,7 @@ from sb3_modec.evaluation.methods import (
     modec_methods,
 )
 from sb3_modec.evaluation.models import load_methods, load_model
-from sb3_modec.evaluation.report import markdown_table, write_report
+from sb3_modec.evaluation.report import markdown_table, random_policy_line, write_report
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES
 from sb3_modec.modec import MoDeC
 
@@ -141,6 +141,7 @@ def demo(args: argparse.Namespace) -> None:
     )
     print(f"Constrained evaluation ({args.episodes} episodes per cell) in {time.perf_counter() - start:.0f} s:\n")
     print(markdown_table(results))
+    print("\n" + random_policy_line(results.random_policy))
     print(
         "\nBudgets are derived from each device's calibration (the toy net runs far below the paper's ms budgets); "
         "simulated devices model latency from the pass's cost, they are not measurements on the boards."
@@ -177,6 +178,7 @@ def evaluate(args: argparse.Namespace) -> None:
     )
     paths = write_report(results, args.output, command=args.command_line)
     print(markdown_table(results))
+    print("\n" + random_policy_line(results.random_policy))
     print(f"\nReport, CSV, JSON and plots written to {args.output}: {', '.join(path.name for path in paths.values())}")
 
 

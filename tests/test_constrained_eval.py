@@ -15,8 +15,9 @@ from sb3_modec.devices.calibration import fit_device_adapter
 from sb3_modec.envs import ToyReachEnv
 from sb3_modec.evaluation import Method, evaluate_constrained, modec_methods, run_cell
 from sb3_modec.evaluation.constrained import derive_budgets, warn_if_within_noise
+from sb3_modec.evaluation.episodes import random_policy_episodes
 from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass
-from sb3_modec.evaluation.report import markdown_table, write_report
+from sb3_modec.evaluation.report import markdown_table, random_policy_line, write_report
 
 ENV_ID = "sb3_modec/ToyReach-v0"
 
@@ -281,6 +282,11 @@ def test_table_json_csv_and_plots_cover_every_cell(model, tmp_path):
     assert all(f"| {budget:.4g} ms |" in table for budgets in results.budgets.values() for budget in budgets)
     report = paths["report"].read_text()
     assert "python -m sb3_modec evaluate" in report and "SIMULATED" in report
+    # the random-action floor: as many episodes as a cell, from the evaluation's seed, in the report and the JSON
+    floor = random_policy_episodes(make_modec_env(ENV_ID, max_episode_steps=5), 2, seed=0)
+    assert data["random_policy"]["successes"] == floor.successes.tolist() == results.random_policy.successes.tolist()
+    assert data["random_policy"]["mean_return"] == pytest.approx(floor.mean_return)  # the same actions and states
+    assert random_policy_line(floor) in report and "Uniform random actions, 2 episodes" in report
     for kind in ("success_plot", "latency_plot"):
         assert paths[kind].read_bytes()[:4] == b"\x89PNG" and paths[kind].stat().st_size < 200_000
 

@@ -193,6 +193,7 @@ def evaluate_seeds(
             reference=ALL_METHODS if experiment.budget_range == "all" else None,
             # derived budgets: only the calibration they come from is sure to fit K = 1 at the lowest
             check_feasible=experiment.budgets is not None or (derive and not results),
+            random_reference=not results,  # the random-action floor does not depend on the models: once
         )
         if chosen is None:  # derived from the first seed's reference calibration, then fixed for the others
             chosen = budgets_by_device(experiment, results[seed])

@@ -29,7 +29,8 @@ from sb3_modec.compare.aggregate import (
 )
 from sb3_modec.compare.experiment import Experiment, load_experiment
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
-from sb3_modec.evaluation.episodes import EpisodeStats, UniformRandomPolicy, evaluate_episodes
+from sb3_modec.evaluation.episodes import EpisodeStats
+from sb3_modec.evaluation.report import random_policy_line
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,7 @@ def run_comparison(
     }
     for evaluation in evaluations:
         numbers = {
-            "random_policy": episode_numbers(evaluation.random_policy),
+            "random_policy": None if evaluation.random_policy is None else evaluation.random_policy.to_dict(),
             "aggregated": [cell.to_dict() for cell in evaluation.cells],
             "per_seed": {str(seed): seed_results.to_dict() for seed, seed_results in evaluation.per_seed.items()},
         }
@@ -145,7 +146,8 @@ class SplitEvaluation:
     :param per_seed: Seed -> its results
     :param cells: The cells over seeds
     :param plots: The success-vs-budget plots
-    :param random_policy: Uniform random actions over the cells' episodes (:func:`random_policy_stats`)
+    :param random_policy: Uniform random actions over a cell's episodes (the first seed's evaluation ran them; they do
+        not depend on the models), ``None`` when no seed was evaluated
     """
 
     split: Optional[str]
@@ -153,23 +155,7 @@ class SplitEvaluation:
     per_seed: dict[int, Any]
     cells: list
     plots: list[Path]
-    random_policy: EpisodeStats
-
-
-def random_policy_stats(experiment: Experiment, env_kwargs: dict[str, Any]) -> EpisodeStats:
-    """
-    The success of uniform random actions (:class:`~sb3_modec.evaluation.episodes.UniformRandomPolicy`) over as many
-    episodes as a cell, from the same first-reset seed: the floor every method's success is read against (a table
-    whose methods all sit near it says nothing about them).
-    """
-    from sb3_modec.common.wrappers import make_modec_env
-
-    env = make_modec_env(experiment.env, **env_kwargs)
-    try:
-        policy = UniformRandomPolicy(env.action_space, seed=experiment.eval_seed)
-        return evaluate_episodes(policy, env, experiment.episodes, seed=experiment.eval_seed)
-    finally:
-        env.close()
+    random_policy: Optional[EpisodeStats]
 
 
 def evaluate_splits(experiment: Experiment, outcome: TrialOutcome, folder: Path, progress_bar: bool) -> list[SplitEvaluation]:
@@ -187,19 +173,9 @@ def evaluate_splits(experiment: Experiment, outcome: TrialOutcome, folder: Path,
             budgets = budgets_by_device(experiment, next(iter(per_seed.values())))
         cells = aggregate(experiment, per_seed)
         plots = plot_success(experiment, cells, folder, split) if cells else []
-        random_policy = random_policy_stats(experiment, env_kwargs)
+        random_policy = next(iter(per_seed.values())).random_policy if per_seed else None
         evaluations.append(SplitEvaluation(split, env_kwargs, per_seed, cells, plots, random_policy))
     return evaluations
-
-
-def episode_numbers(stats: EpisodeStats) -> dict[str, Any]:
-    """An :class:`EpisodeStats` as the JSON holds it: the rate, its CI, the mean return and every episode's outcome."""
-    return {
-        "success_rate": stats.success_rate,
-        "success_ci95": stats.success_ci95,
-        "mean_return": stats.mean_return,
-        "successes": stats.successes.tolist(),
-    }
 
 
 def _report(
@@ -259,13 +235,8 @@ def _table_section(experiment: Experiment, evaluation: SplitEvaluation) -> list[
     won, counted, lost = reference_wins(experiment, cells)
     strictly, _, _ = reference_wins(experiment, cells, strict=True)
     lines = ["", title, "", aggregate_table(experiment, cells), ""]
-    random_policy = evaluation.random_policy
-    lines += [
-        f"Uniform random actions, {len(random_policy.successes)} episodes from the cells' first-reset seed: "
-        f"{100 * random_policy.success_rate:.1f} ± {100 * random_policy.success_ci95:.1f}% success (mean return "
-        f"{random_policy.mean_return:.1f}).",
-        "",
-    ]
+    if evaluation.random_policy is not None:
+        lines += [random_policy_line(evaluation.random_policy), ""]
     lines.append(
         f"{experiment.reference} has a mean success >= every other method's in {won} of {counted} rows "
         f"(> in {strictly}); rows it cannot run are not counted, a method that cannot run a row does not beat it "

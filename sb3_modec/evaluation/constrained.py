@@ -48,7 +48,7 @@ from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.calibration import samples_by_k
 from sb3_modec.devices.online_adapter import OnlineDeviceAdapter
 from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_conditions, choose_model
-from sb3_modec.evaluation.episodes import EpisodeStats, episode_success
+from sb3_modec.evaluation.episodes import EpisodeStats, episode_success, random_policy_episodes
 from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
     EVAL_QUANTILE,
@@ -334,6 +334,7 @@ def evaluate_constrained(
     reference: Optional[str] = None,
     check_feasible: bool = True,
     calibration_seconds: Optional[float] = None,
+    random_reference: bool = True,
 ) -> ConstrainedResults:
     """
     Constrained evaluation of several methods on several devices (see the module docstring for the protocol).
@@ -374,6 +375,8 @@ def evaluate_constrained(
     :param calibration_seconds: Least time each adaptive method's calibration samples on a measured device
         (``None``: :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS`; simulated devices take
         ``samples_per_k`` rounds)
+    :param random_reference: Also run ``n_episodes`` of uniform random actions from the same first-reset seed
+        (:attr:`ConstrainedResults.random_policy`: the floor the methods' success is read against)
     """
     names = [method.name for method in methods]
     check_settings(names, len(devices), n_episodes, quantile, on_infeasible)
@@ -445,6 +448,8 @@ def evaluate_constrained(
                             method, plan, envs[method.name], budget, n_episodes, seed, on_infeasible, bar, online_kwargs
                         )
                     )
+    if random_reference:
+        results.random_policy = random_policy_episodes(next(iter(envs.values())), n_episodes, seed)
     return results
 
 

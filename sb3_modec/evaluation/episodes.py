@@ -35,6 +35,17 @@ class EpisodeStats:
     def mean_return(self) -> float:
         return float(self.returns.mean())
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready values: the rate, its CI (``None`` from a single episode), the mean return, each outcome."""
+        ci95 = self.success_ci95
+        return {
+            "episodes": len(self.successes),
+            "success_rate": self.success_rate,
+            "success_ci95": None if np.isnan(ci95) else ci95,
+            "mean_return": self.mean_return,
+            "successes": self.successes.tolist(),
+        }
+
 
 class UniformRandomPolicy:
     """
@@ -98,3 +109,15 @@ def evaluate_episodes(model: Any, env: gym.Env, n_episodes: int, deterministic: 
         returns.append(episode_return)
         obs, _ = env.reset()
     return EpisodeStats(np.array(successes), np.array(returns))
+
+
+def random_policy_episodes(env: gym.Env, n_episodes: int, seed: int = 0) -> EpisodeStats:
+    """
+    Episodes of uniform random actions (:class:`UniformRandomPolicy`, its draws seeded by ``seed``), run as
+    :func:`evaluate_episodes` runs a model: the floor a trained policy's success is read against.
+
+    :param env: The evaluation env (its first reset is seeded by ``seed``)
+    :param n_episodes: Number of episodes
+    :param seed: Seed of the first reset and of the draws
+    """
+    return evaluate_episodes(UniformRandomPolicy(env.action_space, seed=seed), env, n_episodes, seed=seed)

@@ -13,6 +13,7 @@ import numpy as np
 
 from sb3_modec.common.budgets import MovingBudget
 from sb3_modec.devices.calibration import DEFAULT_MEASURED_SECONDS
+from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.results import Budget, CellResult, ConstrainedResults
 
 MISSING = "-"
@@ -143,6 +144,18 @@ def calibration_table(results: ConstrainedResults) -> str:
     return "\n".join(lines)
 
 
+def random_policy_line(stats: Optional[EpisodeStats]) -> str:
+    """The sentence under a table that states the random-action floor (empty without one)."""
+    if stats is None:
+        return ""
+    ci95 = stats.success_ci95
+    spread = "" if np.isnan(ci95) else f" ± {100 * ci95:.1f}"
+    return (
+        f"Uniform random actions, {len(stats.successes)} episodes from the cells' first-reset seed: "
+        f"{100 * stats.success_rate:.1f}{spread}% success (mean return {stats.mean_return:.1f})."
+    )
+
+
 def markdown_report(results: ConstrainedResults, command: Optional[str] = None, plots: Sequence[str] = ()) -> str:
     """
     A full Markdown report: the command, the settings, the devices, the tables and the plots.
@@ -195,6 +208,7 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
         "",
         markdown_table(results),
         "",
+        *([random_policy_line(results.random_policy), ""] if results.random_policy is not None else []),
         f"Mean return, latency and K of each cell{generic}:",
         "",
         details_table(results),

@@ -170,6 +170,8 @@ class ConstrainedResults:
     :param cells: One result per (device, budget, method)
     :param calibrations: One calibration per (device, adaptive method)
     :param settings: The evaluation's settings (env, episodes, seed, calibration samples per K, penalty)
+    :param random_policy: Uniform random actions over as many episodes as a cell, from the same first-reset seed
+        (:func:`~sb3_modec.evaluation.episodes.random_policy_episodes`); ``None``: not run
     """
 
     methods: list[str]
@@ -179,6 +181,7 @@ class ConstrainedResults:
     cells: list[CellResult] = field(default_factory=list)
     calibrations: list[Calibration] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)
+    random_policy: Optional[EpisodeStats] = None
 
     def cell(self, device: str, budget_ms: Budget, method: str) -> CellResult:
         """The result of one cell (``device`` is the device label)."""
@@ -202,4 +205,5 @@ class ConstrainedResults:
             ],
             "cells": [cell.to_dict() for cell in self.cells],
             "calibrations": [calibration.to_dict() for calibration in self.calibrations],
+            "random_policy": None if self.random_policy is None else self.random_policy.to_dict(),
         }
