@@ -1,14 +1,9 @@
-# experiments/comparison_toy.yml with seeds: [0] (the same trials when run with the same --output): the seed that
-# finished within the session on the 2-core machine; comparison_toy.yml has the three seeds (the reasons for its
-# steps and condition grids are there).
+# experiments/comparison_toy.yml with seeds: [0] (the same trials when run with the same --output): a third of its
+# trials, for a machine that cannot afford all 21; comparison_toy.yml has the three seeds (the reasons for its steps
+# and condition grids are there).
 # python -m sb3_modec compare experiments/comparison_toy_1seed.yml --output comparisons/comparison_toy
 env: sb3_modec/ToyReach-v0
-# 4000 env steps (half the toy entry's 8000), MoDeC's phases scaled alike (5/8 pre-training, 2/8 joint, 1/8
-# distillation): 21 trainings at 8000 steps did not fit one 3-hour session on the 2-core machine (about 30 min each
-# with the rest of the session beside them); at 4000 steps the toy policies reach about 95% rollout success.
-# MoDeC's evaluated success at 4000 steps is far lower (seed 0: 3.3% at K = 1, at most 40%; the baselines 50-100%):
-# see docs/results/comparison_toy.md; the toy entries' 8000 steps are the fair setting when the machine affords them.
-n_timesteps: 4000
+n_timesteps: 8000
 seeds: [0]
 devices: [orin, xavier_nx, nano, nano_cpu]  # simulated
 budgets: derived
@@ -19,7 +14,6 @@ methods:
   MoDeC:
     algo: modec
     config: ../zoo_configs/modec.yml
-    hyperparams: {pretrain_steps: 2500, joint_steps: 1000, distill_steps: 500}
   DS-Net: {algo: dsnet, config: ../zoo_configs/dsnet.yml}
   RL-AA: {algo: rlaa, config: ../zoo_configs/rlaa.yml}
   D2NN: {algo: d2nn, config: ../zoo_configs/d2nn.yml, targets: [5, 16]}
