@@ -30,7 +30,7 @@ from sb3_modec.compare.aggregate import (
 from sb3_modec.compare.experiment import Experiment, load_experiment
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
-from sb3_modec.evaluation.report import random_policy_line
+from sb3_modec.evaluation.report import compact_dict, random_policy_line
 
 
 @dataclass(frozen=True)
@@ -122,15 +122,15 @@ def run_comparison(
         numbers = {
             "random_policy": None if evaluation.random_policy is None else evaluation.random_policy.to_dict(),
             "aggregated": [cell.to_dict() for cell in evaluation.cells],
-            "per_seed": {str(seed): seed_results.to_dict() for seed, seed_results in evaluation.per_seed.items()},
+            "per_seed": {str(seed): compact_dict(seed_results) for seed, seed_results in evaluation.per_seed.items()},
         }
         if evaluation.split is None:
             results.update(numbers)
         else:
             results.setdefault("splits", {})[evaluation.split] = {"env_kwargs": evaluation.env_kwargs, **numbers}
     results_path = folder / "results.json"
-    with open(results_path, "w") as file:
-        json.dump(results, file, indent=2, default=str)
+    with open(results_path, "w") as file:  # compact, as evaluate's (see sb3_modec.evaluation.report.write_json)
+        json.dump(results, file, separators=(",", ":"), default=str)
     report_path = folder / "report.md"
     report_path.write_text(_report(experiment, experiment_path, outcome, evaluations, evaluation_s, command))
     return ComparisonRun(experiment, outcome, report_path, results_path, evaluation_s)

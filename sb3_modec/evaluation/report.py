@@ -222,17 +222,22 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
 SAMPLE_DECIMALS = 6
 
 
-def write_json(results: ConstrainedResults, path: Union[str, Path]) -> None:
-    """
-    Every number of the evaluation (cells, calibration samples, settings) as compact JSON (no indentation; latencies of
-    the samples to :data:`SAMPLE_DECIMALS` decimals): a host calibration keeps 30 s of samples per method, a few
-    hundred thousand per evaluation, which indented JSON wrote as 13 MB. ``report.md`` and ``results.csv`` are the
-    human-readable views.
-    """
+def compact_dict(results: ConstrainedResults) -> dict:
+    """:meth:`ConstrainedResults.to_dict` with the calibration samples' latencies to :data:`SAMPLE_DECIMALS` decimals."""
     data = results.to_dict()
     for calibration in data["calibrations"]:
         calibration["samples"] = [[k, round(latency, SAMPLE_DECIMALS)] for k, latency in calibration["samples"]]
-    Path(path).write_text(json.dumps(data, separators=(",", ":")))
+    return data
+
+
+def write_json(results: ConstrainedResults, path: Union[str, Path]) -> None:
+    """
+    Every number of the evaluation (cells, calibration samples, settings) as compact JSON (no indentation; latencies of
+    the samples to :data:`SAMPLE_DECIMALS` decimals, :func:`compact_dict`): a host calibration keeps 30 s of samples
+    per method, a few hundred thousand per evaluation, which indented JSON wrote as 13 MB. ``report.md`` and
+    ``results.csv`` are the human-readable views.
+    """
+    Path(path).write_text(json.dumps(compact_dict(results), separators=(",", ":")))
 
 
 def write_csv(results: ConstrainedResults, path: Union[str, Path]) -> None:
