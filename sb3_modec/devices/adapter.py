@@ -239,10 +239,11 @@ class DeviceAdapter:
             fits = needs[None, :] <= budgets.astype(np.float32).reshape(-1, 1)
             cap = np.where(fits, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
             k = np.minimum(k, cap)
-            k = np.where(fits.all(axis=1).reshape(budgets.shape), self.num_modules, k)  # every K measured to fit
-        else:  # every calibrated latency fits
+            every_k_fits = fits.all(axis=1).reshape(budgets.shape)  # every K's target fits
+        else:
             assert self.latency_range_ms is not None
-            k = np.where(budgets >= self.latency_range_ms[1], self.num_modules, k)
+            every_k_fits = budgets >= self.latency_range_ms[1]  # every calibrated latency fits
+        k = np.where(every_k_fits, self.num_modules, k)
         k = np.where(below, 1, k)
         return int(k) if k.ndim == 0 else k
 
