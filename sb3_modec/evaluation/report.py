@@ -234,7 +234,7 @@ def write_json(results: ConstrainedResults, path: Union[str, Path]) -> None:
     """
     Every number of the evaluation (cells, calibration samples, settings) as compact JSON (no indentation; latencies of
     the samples to :data:`SAMPLE_DECIMALS` decimals, :func:`compact_dict`): a host calibration keeps 30 s of samples
-    per method, a few hundred thousand per evaluation, which indented JSON wrote as 13 MB. ``report.md`` and
+    per method, a few hundred thousand per evaluation, which indented JSON made many times larger. ``report.md`` and
     ``results.csv`` are the human-readable views.
     """
     Path(path).write_text(json.dumps(compact_dict(results), separators=(",", ":")))
