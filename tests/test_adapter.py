@@ -4,7 +4,7 @@ import torch as th
 from helpers import no_op, small_net_cost, small_net_factory
 
 from sb3_modec.devices import load_device
-from sb3_modec.devices.adapter import DeviceAdapter, device_adaptation_loss
+from sb3_modec.devices.adapter import FLOOR_TOLERANCE, DeviceAdapter, device_adaptation_loss
 from sb3_modec.devices.calibration import collect_latency_samples, fit_device_adapter
 
 NUM_MODULES = 16
@@ -148,6 +148,27 @@ def test_targets_cap_k_across_a_gap(tmp_path):
     adapter.save(tmp_path / "adapter.json")
     loaded = DeviceAdapter.load(tmp_path / "adapter.json")
     np.testing.assert_array_equal(loaded.predict_k(budgets), adapter.predict_k(budgets))
+
+
+def test_a_k_runs_only_under_a_budget_its_own_target_fits():
+    """Targets not monotone in K (K = 2, 3 run routing that K = 4, 5 skip, as a toy model's pi_ms masks did): the
+    monotone pi_da cannot tell them apart: no budget gets a K whose own target exceeds it, nor a K above pi_da's."""
+    from sb3_modec.devices.calibration import fit_percentile_adapter
+
+    rng = np.random.default_rng(0)
+    medians = {1: 0.39, 2: 1.21, 3: 1.09, 4: 0.71, 5: 0.73, **{k: 1.3 + 0.03 * k for k in range(6, 17)}}
+    samples = [(k, medians[k] * rng.uniform(1.0, 1.1)) for k in medians for _ in range(32)]
+    adapter, targets = fit_percentile_adapter(samples, 16)
+    budgets = np.linspace(adapter.min_budget_ms, max(targets.targets_ms.values()) * 1.05, 400)
+    ks = adapter.predict_k(budgets)
+    pi_da = np.clip(np.floor(adapter.output(budgets) + FLOOR_TOLERANCE), 1, 16)
+    top = max(targets.targets_ms.values())
+    for budget, k, fitted_k in zip(budgets, ks, pi_da, strict=True):
+        assert targets.targets_ms[int(k)] <= budget * (1 + 1e-6) or k == 1
+        assert k <= fitted_k or budget >= top  # a budget every target fits runs K = N
+    # the case arises: pi_da capped by the largest K that fits would run a K over its own target
+    largest = [max(k for k, need in targets.targets_ms.items() if need <= budget) for budget in budgets]
+    assert any(targets.targets_ms[int(min(f, c))] > b for f, c, b in zip(pi_da, largest, budgets, strict=True))
 
 
 def test_a_budget_every_target_fits_runs_every_module():

@@ -50,8 +50,10 @@ class DeviceAdapter:
     in the budget.
 
     Capped by the calibrated targets: where the adapter knows the budget each K needs (:attr:`targets_ms`, set by
-    :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`), K is at most the largest K whose target fits the
-    budget. This is this package's addition to the paper's pi_da: a piecewise-linear fit is not identified between
+    :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`), K is the largest K up to pi_da's whose own target
+    fits the budget (K = 1 when none does). Its own: a K's latency need not grow with K (K = 2 and 3 may run routing
+    that K = 4 skips), so a K below one whose target fits can still overrun, and a monotone pi_da cannot tell such
+    Ks apart. This is this package's addition to the paper's pi_da: a piecewise-linear fit is not identified between
     calibrated latencies far apart (on the deployment runtime K = 1 runs no routing network and K = 2 often runs all
     of it, see :mod:`sb3_modec.nets.deployed_pass`), and L_DA alone may put its rise anywhere in such a gap, i.e.
     predict a K for a budget below that K's measured need. Conversely, a budget that every calibrated target fits
@@ -233,12 +235,12 @@ class DeviceAdapter:
             )
         k = np.clip(np.floor(self.output(budgets) + FLOOR_TOLERANCE), 1, self.num_modules).astype(np.int64)
         targets = self.calibrated_targets()
-        if targets:  # the largest K whose calibrated target fits (float32 comparison, as below_minimum)
+        if targets:  # the largest K up to pi_da's whose own calibrated target fits (float32, as below_minimum)
             ks = np.array(sorted(targets), dtype=np.int64)
             needs = np.array([targets[int(key)] for key in ks], dtype=np.float64).astype(np.float32)
             fits = needs[None, :] <= budgets.astype(np.float32).reshape(-1, 1)
-            cap = np.where(fits, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
-            k = np.minimum(k, cap)
+            allowed = fits & (ks[None, :] <= k.reshape(-1, 1))
+            k = np.where(allowed, ks[None, :], 1).max(axis=1).reshape(budgets.shape)
             every_k_fits = fits.all(axis=1).reshape(budgets.shape)  # every K's target fits
         else:
             assert self.latency_range_ms is not None
