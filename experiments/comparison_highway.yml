@@ -9,14 +9,15 @@
 # method trains the same 21000 env steps, its full-capacity pass at about the multiply-adds of MoDeC's 4 x 4 x 128
 # actor (292,224 MACs on this env): DS-Net's and RL-AA's widest actor [368, 368, 368] (about 290K), D2NN's modules
 # 128 wide (292,480), DRNet's nodes 132 wide (291,720); the zoo's driving-suite entries (50000 steps, width 256) would
-# take about 2 h per trial here. Not yet run end to end: 7 trials, 2 at a time (MoDeC's took 17 min alone; the
-# baselines' training speed on this env is not measured); the evaluation calibrates each adaptive method in its own
-# episodes on each device (230 samples per K: about 3700 env steps per method and device) and runs 10 episodes
-# (2 per scenario) per cell.
+# take about 2 h per trial here. D2NN and DRNet train one condition each, target 4 (a pass of about 4 / 16 of the full
+# net): 5 trials, 2 at a time, about 20-25 min each (their target-16 trials would add a round of about 25 min: add
+# 16 to targets and rerun, the runner trains only those). One simulated board: the evaluation calibrates each adaptive
+# method in its own episodes (230 samples per K: about 3700 env steps per method and device, at 20-40 env steps/s)
+# and runs 10 episodes (2 per scenario) per cell. Results: docs/results/comparison_highway.md.
 env: sb3_modec/HighwaySuite-v0
 n_timesteps: 21000
 seeds: [0]
-devices: [orin, nano_cpu]  # simulated; the host rows need a quiet machine
+devices: [orin]  # simulated; the host rows need a quiet machine
 budgets: derived
 num_budgets: 3
 episodes: 10
@@ -43,10 +44,10 @@ methods:
   D2NN:
     algo: d2nn
     config: ../zoo_configs/d2nn.yml
-    targets: [4, 16]
+    targets: [4]
     hyperparams: {policy_kwargs: "dict(module_width=128, net_arch=[256, 256])"}
   DRNet:
     algo: drnet
     config: ../zoo_configs/drnet.yml
-    targets: [4, 16]
+    targets: [4]
     hyperparams: {policy_kwargs: "dict(node_width=132, net_arch=[256, 256])"}
