@@ -13,14 +13,14 @@
 # net): 5 trials, 2 at a time, about 20-25 min each (their target-16 trials would add a round of about 25 min: add
 # 16 to targets and rerun, the runner trains only those). One simulated board: the evaluation calibrates each adaptive
 # method in its own episodes (230 samples per K: about 3700 env steps per method and device, at 20-40 env steps/s)
-# and runs 10 episodes (2 per scenario) per cell. Results: docs/results/comparison_highway.md.
+# and runs 30 episodes (6 per scenario) per cell. Results: docs/results/comparison_highway.md.
 env: sb3_modec/HighwaySuite-v0
 n_timesteps: 21000
 seeds: [0]
 devices: [orin]  # simulated; the host rows need a quiet machine
 budgets: derived
 num_budgets: 3
-episodes: 10
+episodes: 30
 reference: MoDeC
 methods:
   MoDeC:
