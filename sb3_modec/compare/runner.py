@@ -10,7 +10,6 @@ a directory of links to a per-condition method's per-target models, as ``evaluat
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 import time
@@ -30,7 +29,7 @@ from sb3_modec.compare.aggregate import (
 from sb3_modec.compare.experiment import Experiment, load_experiment
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
-from sb3_modec.evaluation.report import compact_dict, random_policy_line
+from sb3_modec.evaluation.report import compact_dict, random_policy_line, write_compact_json
 
 
 @dataclass(frozen=True)
@@ -129,8 +128,7 @@ def run_comparison(
         else:
             results.setdefault("splits", {})[evaluation.split] = {"env_kwargs": evaluation.env_kwargs, **numbers}
     results_path = folder / "results.json"
-    with open(results_path, "w") as file:  # compact, as evaluate's (see sb3_modec.evaluation.report.write_json)
-        json.dump(results, file, separators=(",", ":"), default=str)
+    write_compact_json(results, results_path)
     report_path = folder / "report.md"
     report_path.write_text(_report(experiment, experiment_path, outcome, evaluations, evaluation_s, command))
     return ComparisonRun(experiment, outcome, report_path, results_path, evaluation_s)

@@ -237,7 +237,17 @@ def write_json(results: ConstrainedResults, path: Union[str, Path]) -> None:
     per method, a few hundred thousand per evaluation, which indented JSON made many times larger. ``report.md`` and
     ``results.csv`` are the human-readable views.
     """
-    Path(path).write_text(json.dumps(compact_dict(results), separators=(",", ":")))
+    write_compact_json(compact_dict(results), path)
+
+
+def write_compact_json(data: dict, path: Union[str, Path]) -> None:
+    """
+    ``data`` as JSON without indentation (values JSON cannot hold written as their ``str``), as every results file.
+
+    :param data: JSON-ready values
+    :param path: The file to write
+    """
+    Path(path).write_text(json.dumps(data, separators=(",", ":"), default=str))
 
 
 def write_csv(results: ConstrainedResults, path: Union[str, Path]) -> None:
