@@ -31,6 +31,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -57,8 +58,6 @@ TARGETS = {
     "speedup 2x": "deployed N/4 >= 2x full",
 }
 ENV_ID = "sb3_modec/ToyReach-v0"
-#: Widest modules timed with prepacked sessions too (``ModularRuntime(prepack=True)``: a packed weight copy per session)
-PREPACKED_MAX_WIDTH = 256
 
 
 def machine_load() -> str:
@@ -128,6 +127,38 @@ def gemm_chain(modules: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray, keep
     return lambda: session.run_with_iobinding(binding)
 
 
+def sibling(mask: np.ndarray, num_layers: int) -> np.ndarray:
+    """A mask with the same per-layer counts on other modules (each layer's bits rolled by one; equal where a layer
+    has none or all of its modules)."""
+    return np.roll(mask.reshape(num_layers, -1), 1, axis=1).reshape(-1)
+
+
+def first_calls(
+    folder: str, masks: dict[int, list[np.ndarray]], observation: np.ndarray, task: np.ndarray, num_layers: int
+) -> dict[str, dict[int, float]]:
+    """
+    What a mask the runtime was not prepared for costs, medians (us) per K over the masks that differ from their
+    sibling: its first call when a sibling (same count pattern) was prepared, so it is bound at that call ("late");
+    its second call ("bound"); and its call on a runtime with no session of its pattern (the generic graph).
+    """
+    late = ModularRuntime(folder, masks=[])
+    bare = ModularRuntime(folder, masks=[])
+    timings: dict[str, dict[int, list[float]]] = {name: {} for name in ("late", "bound", "generic")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the generic graph's warning, expected here
+        for k, k_masks in masks.items():
+            for mask in k_masks:
+                if np.array_equal(sibling(mask, num_layers), mask):
+                    continue
+                late.prepare([sibling(mask, num_layers)])
+                for name, runner in (("late", late), ("bound", late), ("generic", bare)):
+                    start = time.perf_counter()
+                    runner.run_actor(observation, task, mask)
+                    timings[name].setdefault(k, []).append(time.perf_counter() - start)
+    assert bare.late_bindings == 0 and late.misses == 0
+    return {name: {k: float(np.median(v)) * 1e6 for k, v in per_k.items()} for name, per_k in timings.items()}
+
+
 def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     """Medians (us) per K of the runtime's actor, the eager actor, the floor, the deployed pass with pi_ms; FLOPs."""
     env = make_modec_env(ENV_ID, num_modules=16)
@@ -146,15 +177,10 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         export_runtime(policy, folder, num_states=1, max_masks=1, check=0)
         runtime = ModularRuntime(folder, masks=[])
-        # ONNX Runtime's own packed copy of each session's Gemm weights (one copy per session: memory grows with the
-        # sessions, so only for widths up to PREPACKED_MAX_WIDTH)
-        prepacked = ModularRuntime(folder, masks=[], prepack=True) if width <= PREPACKED_MAX_WIDTH else None
         onnx_selector = ModularRuntime(folder, masks=[], selector="onnx")
         selector_timings: dict[str, list[float]] = {"numpy": [], "onnx": []}
         selected = {k: runtime.select(observation, task, k) for k in range(1, n + 1)}  # pi_ms's masks on this state
         runtime.prepare([mask for k in masks for mask in masks[k]] + list(selected.values()) + [np.ones(n, bool)])
-        if prepacked is not None:
-            prepacked.prepare([mask for k in masks for mask in masks[k]])
         modules = [
             net.module_weights[layer][j].detach().numpy() for layer in range(net.num_layers) for j in range(net.num_modules)
         ]
@@ -169,7 +195,7 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
             for k in masks
         }
         runtime.run_actor(observation, task, masks[1][0])  # fills the bound input buffers the sessions read
-        columns = ("runtime", "session", "prepacked", "eager", "gemms", "floor", "deployed")
+        columns = ("runtime", "session", "eager", "gemms", "floor", "deployed")
         timings = {column: {k: [] for k in masks} for column in columns}
         full_timings: list[float] = []
         torch_masks = {k: [th.as_tensor(mask, dtype=th.float32) for mask in masks[k]] for k in masks}
@@ -183,8 +209,6 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                 "floor": lambda k, index: floor_call(x, floor_weights[k][index]),
                 "deployed": lambda k, index: runtime.act(observation, task, k),  # pi_ms + the actor on its mask
             }
-            if prepacked is not None:
-                calls["prepacked"] = lambda k, index: prepacked.run_actor(observation, task, masks[k][index])
             for round_index in range(rounds + 5):  # 5 warm-up rounds
                 warm = round_index < 5
                 pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
@@ -207,14 +231,16 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                     chooser.select(observation, task, n // 4)
                     if not warm:
                         selector_timings[name].append(time.perf_counter() - start)
-        assert runtime.misses == 0
+        assert runtime.misses == 0 and runtime.late_bindings == 0
+        unprepared = first_calls(folder, masks, observation, task, net.num_layers)
     medians = {
         column: {k: float(np.median(values)) * 1e6 for k, values in per_k.items() if values}
         for column, per_k in timings.items()
     }
     flops = {k: float(np.mean([net.flops(th.as_tensor(mask, dtype=th.float32)) for mask in masks[k]])) for k in masks}
     selectors = {name: float(np.median(values)) * 1e6 for name, values in selector_timings.items()}
-    return dict(medians=medians, flops=flops, full_deployed=float(np.median(full_timings)) * 1e6, n=n, selectors=selectors)
+    full_deployed = float(np.median(full_timings)) * 1e6
+    return dict(medians=medians, flops=flops, full_deployed=full_deployed, n=n, selectors=selectors, unprepared=unprepared)
 
 
 def monotone(values: dict[int, float], tolerance: float = 1.05) -> tuple[bool, list[int]]:
@@ -229,19 +255,17 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
     quarter = n // 4
     runtime, session, gemms = (medians[c] for c in ("runtime", "session", "gemms"))
     eager, floor, deployed = (medians[c] for c in ("eager", "floor", "deployed"))
-    prepacked = medians.get("prepacked") or {}
     lines = [
         f"## module width {width}",
         "",
-        "| K | runtime (us) | runtime / K=N | session alone (us) | prepacked runtime (us) | eager torch (us) | "
+        "| K | runtime (us) | runtime / K=N | session alone (us) | eager torch (us) | "
         "ONNX Runtime Gemms alone (us) | floor (us) | runtime / floor | FLOPs (MACs) | FLOPs / K=N | "
         "deployed pass with pi_ms (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k in sorted(runtime):
-        packed = f"{prepacked[k]:.1f}" if k in prepacked else "-"
         lines.append(
-            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {session[k]:.1f} | {packed} | {eager[k]:.1f} | "
+            f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {session[k]:.1f} | {eager[k]:.1f} | "
             f"{gemms[k]:.1f} | {floor[k]:.1f} | {runtime[k] / floor[k]:.2f} | {flops[k]:.0f} | {flops[k] / flops[n]:.2f} | "
             f"{deployed[k]:.1f} |"
         )
@@ -273,16 +297,12 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
         f"- eager torch median monotone in K: {verdict(eager_monotone)}"
         + (f" (exceeded after K = {eager_bad})" if eager_bad else "")
         + ".",
-        *(
-            [
-                f"- prepacked runtime: latency(K = N/4) / latency(K = N) = {prepacked[quarter] / prepacked[n]:.2f}, "
-                f"latency(K = N) / floor(K = N) = {prepacked[n] / floor[n]:.2f}."
-            ]
-            if prepacked
-            else []
-        ),
         f"- deployed pass with pi_ms at K = N/4: {deployed[quarter]:.1f} us; the full net's deployed pass (every module, no "
         f"selector, its own session): {result['full_deployed']:.1f} us; speed-up {speedup:.2f}x.",
+        f"- a mask the runtime was not prepared for, K = N/4 (medians over that K's masks; one call each): bound at its "
+        f"first call, since a mask of its count pattern was prepared, {result['unprepared']['late'][quarter]:.1f} us; its "
+        f"second call {result['unprepared']['bound'][quarter]:.1f} us; with no session of its pattern (the generic graph) "
+        f"{result['unprepared']['generic'][quarter]:.1f} us.",
         f"- selector alone (pi_ms's scores and top-K, K = N/4): numpy {result['selectors']['numpy']:.1f} us, ONNX Runtime "
         f"session {result['selectors']['onnx']:.1f} us.",
         f"- at K = N, of the runtime's {runtime[n]:.1f} us: the Python call around the session (input checks and copies) "
@@ -338,11 +358,10 @@ def main() -> None:
         "Net: the 4 x 4 soft-modular actor (untrained) on the toy env's spaces, deterministic action, batch 1. Columns:",
         "",
         "- **runtime**: the deployment runtime (`sb3_modec.runtime.ModularRuntime.run_actor`): the ONNX Runtime session "
-        "specialised for the mask, which runs only the selected modules (one Gemm each, weights shared, not copied);",
-        f"- **prepacked runtime** (widths <= {PREPACKED_MAX_WIDTH}): the same with `ModularRuntime(prepack=True)`, ONNX "
-        "Runtime's packed copy of each session's weights (faster `Gemm`s, but one copy of its modules per session);",
+        "of the mask's count pattern, bound to the mask, which runs only the selected modules (one Gemm each, weights "
+        "shared, not copied);",
         "- **eager torch**: `MoDeCActor(obs, deterministic=True, mask=mask)` (the training / `predict` path);",
-        "- **session alone**: the runtime's session for the mask run on its bound buffers (`ModularRuntime.session(mask)"
+        "- **session alone**: the runtime's pattern session on the mask's binding (`ModularRuntime.session(mask)"
         ".run()`), without `run_actor`'s input checks and copies;",
         "- **ONNX Runtime Gemms alone**: the selected modules' `Gemm`s and nothing else, chained in one ONNX Runtime "
         "session on the same shared weights, bound to buffers (ONNX Runtime's own floor);",

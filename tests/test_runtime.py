@@ -5,10 +5,13 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 
 pytest.importorskip("onnxruntime", reason="needs the [runtime] extra: pip install -e .[runtime]")
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
@@ -42,6 +45,21 @@ def env_observations(n: int, num_modules: int = 16, seed: int = 0) -> list[dict[
     return observations
 
 
+@contextmanager
+def no_sessions(runtime: ModularRuntime) -> Iterator[None]:
+    """The runtime without its pattern sessions and bindings inside the block (restored after it)."""
+    saved = dict(runtime._bindings), dict(runtime._pattern_sessions)
+    runtime._bindings.clear()
+    runtime._pattern_sessions.clear()
+    try:
+        yield
+    finally:
+        runtime._bindings.clear()
+        runtime._pattern_sessions.clear()
+        runtime._bindings.update(saved[0])
+        runtime._pattern_sessions.update(saved[1])
+
+
 @pytest.fixture(scope="module")
 def model() -> MoDeC:
     return tiny_model()
@@ -61,7 +79,7 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
     observations = env_observations(96)
     runtime = ModularRuntime(exported)
     masks = [runtime.select(obs["observation"], obs["task"], int(obs["budget"][0])) for obs in observations]
-    runtime.prepare(masks[:48])  # half the masks on specialised sessions, the others (maybe) on the generic graph
+    runtime.prepare(masks[:48])  # half the masks bound, the others bound at their first call or on the generic graph
     for obs, mask in zip(observations, masks, strict=True):
         assert mask.sum() == int(obs["budget"][0])
         expected = model.predict(obs, deterministic=True)[0]
@@ -70,7 +88,7 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
     onnx_selector = ModularRuntime(exported, masks=[], selector="onnx")  # the selector graph picks the same masks
     for obs, mask in zip(observations, masks, strict=True):
         np.testing.assert_array_equal(onnx_selector.select(obs["observation"], obs["task"], int(obs["budget"][0])), mask)
-    with pytest.warns(UserWarning, match="no specialised session"):  # a mask without a session: generic graph
+    with pytest.warns(UserWarning, match="no session of its count pattern"):  # no pattern session: generic graph
         bare = ModularRuntime(exported, masks=[])
         np.testing.assert_allclose(
             bare.predict(observations[0]), model.predict(observations[0], deterministic=True)[0], atol=1e-5
@@ -83,10 +101,29 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
     )
 
 
+def test_an_unprepared_mask_of_a_built_pattern_is_bound_at_its_first_call(model, exported):
+    """A mask that was not prepared runs on its pattern's session (bound at its first call), not on the generic graph;
+    its action is predict's with that mask, and its second call reuses the binding."""
+    runtime = ModularRuntime(exported, masks=[])
+    prepared = np.zeros(16, bool)
+    prepared[[0, 1, 4, 9]] = True  # counts 2, 1, 1, 0
+    other = np.zeros(16, bool)
+    other[[2, 3, 7, 10]] = True  # the same counts, other modules and routing indices
+    runtime.prepare([prepared])
+    assert runtime.patterns == 1 and runtime.prepared == 1
+    try:
+        for obs in env_observations(4, seed=5):
+            model.policy.set_selector("fixed", th.as_tensor(other, dtype=th.float32))
+            expected = model.predict(obs, deterministic=True)[0]
+            np.testing.assert_allclose(runtime.run_actor(obs["observation"], obs["task"], other), expected, atol=1e-5)
+    finally:
+        model.policy.set_selector("ms")
+    assert runtime.misses == 0 and runtime.late_bindings == 1 and runtime.prepared == 2 and runtime.patterns == 1
+
+
 def test_iterative_selector_matches_predict_with_ims(model, exported, tmp_path, monkeypatch):
     """MoDeC-I on the runtime: pi_ims's K greedy picks in numpy are the eager selector's, and the action is predict's
     with the "ims" selector; an export without pi_ims's weights says so."""
-    import torch as th
 
     from sb3_modec.runtime import export as export_module
 
@@ -144,7 +181,6 @@ def test_modelled_operators_are_the_graphs(model, exported):
     """What the simulated devices model is what the runtime runs: for every count pattern, the policy's
     ``PassCost.num_kernels`` of the full-net selector is the number of operators of the pattern's graph."""
     import onnx
-    import torch as th
 
     from sb3_modec.runtime.graphs import count_patterns, template_name
 
@@ -373,7 +409,7 @@ def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_p
     with th.no_grad():
         expected = model.policy.actor(obs_tensor, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
     assert np.isfinite(expected).all()
-    with pytest.warns(UserWarning, match="no specialised session"):
+    with pytest.warns(UserWarning, match="no session of its count pattern"):
         generic = ModularRuntime(tmp_path / "export", masks=[]).run_actor(
             observation["observation"], observation["task"], mask
         )
@@ -397,12 +433,8 @@ def test_cells_count_the_steps_on_the_generic_graph(model):
     method, device = Method("MoDeC", model.policy, "ms"), load_device("host:onnx")
     runtime = policy_runtime(model.policy)
     with_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)  # K = N: the full mask's session
-    sessions = dict(runtime._sessions)
-    runtime._sessions.clear()
-    try:
+    with no_sessions(runtime):
         without_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
-    finally:
-        runtime._sessions.update(sessions)
     simulated = run_cell(method, load_device("orin"), make_modec_env(ENV_ID), 100.0, 1)
     assert with_sessions.generic_steps == 0 and with_sessions.steps > 0
     assert without_sessions.generic_steps == without_sessions.steps > 0
@@ -441,19 +473,14 @@ def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(
 
     method, device = Method("MoDeC", model.policy, "ms"), MissRecorder()
     runtime = policy_runtime(model.policy)
-    sessions = dict(runtime._sessions)
-    runtime._sessions.clear()
-    try:
+    with no_sessions(runtime):
         calibration = calibrate_method(method, device, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=0)
-        built = len(runtime._sessions)
-        assert built > 0 and sum(device.missed) == built  # one generic pass per mask met, then its session
+        built = runtime.patterns  # a mask of a pattern met before is bound at its first call: no generic pass
+        assert built > 0 and sum(device.missed) == built <= runtime.prepared  # one generic pass per pattern met
         assert len(device.missed) == 16 * (2 + 2) + built  # warmup and sample rounds, plus one retiming per build
         assert all(not device.missed[i + 1] for i, missed in enumerate(device.missed) if missed)  # retimed on it
         assert len(calibration.samples) == 32
-        runtime._sessions.clear()
+    with no_sessions(runtime):
         device.missed = []
         cell = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
-        assert cell.generic_steps == cell.steps == len(device.missed) and not runtime._sessions
-    finally:
-        runtime._sessions.clear()
-        runtime._sessions.update(sessions)
+        assert cell.generic_steps == cell.steps == len(device.missed) and not runtime.patterns

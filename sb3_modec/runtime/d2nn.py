@@ -7,9 +7,10 @@ templates, generic graph; :class:`~sb3_modec.runtime.masked_actor.MaskedActorRun
 The mask is exactly :meth:`sb3_modec.baselines.d2nn.policies.ControlNodes.masks_from_logits` with
 ``deterministic=True``: a module runs where its logit is > 0, and a row that keeps none keeps its largest logit
 (the first of equal ones, as torch's ``argmax``). The model serves one condition (``target_budget``): the module
-budget K of an observation is only checked (1..N), as the policy checks it. Sessions are built when the runtime loads
-for the masks the export saw the control nodes pick on its states; the step is two ONNX Runtime calls (the control
-nodes' session and the mask's), as MoDeC's. numpy and onnxruntime only.
+budget K of an observation is only checked (1..N), as the policy checks it. The masks the export saw the control
+nodes pick on its states are bound when the runtime loads (their patterns' sessions built); another mask of one of
+those patterns is bound at its first call; the step is two ONNX Runtime calls (the control nodes' session and the
+mask's), as MoDeC's. numpy and onnxruntime only.
 """
 
 from __future__ import annotations
@@ -34,9 +35,8 @@ class D2NNRuntime(MaskedActorRuntime):
 
     :param folder: Folder written by ``python -m sb3_modec export``
     :param threads: ONNX Runtime intra-op threads
-    :param masks: Masks to build sessions for when loading (default: those the export saw the control nodes pick)
-    :param max_sessions: At most this many mask sessions
-    :param prepack: Let ONNX Runtime pack the ``Gemm`` weights (off by default, as for MoDeC's runtime)
+    :param masks: Masks to bind when loading (default: those the export saw the control nodes pick)
+    :param max_sessions: At most this many bound masks
     """
 
     methods: ClassVar[tuple[str, ...]] = ("d2nn",)
@@ -47,19 +47,18 @@ class D2NNRuntime(MaskedActorRuntime):
         threads: int = 1,
         masks: Union[Iterable[np.ndarray], None] = None,
         max_sessions: int = 4096,
-        prepack: bool = False,
     ) -> None:
         manifest = read_manifest(folder, self.methods)
         check_actor_folder(folder, manifest, [CONTROL_NODES_FILE])
         check_contents(folder, manifest, ("num_budgets", "target_budget"), [])
-        super().__init__(folder, manifest, threads, masks, max_sessions, prepack)
+        super().__init__(folder, manifest, threads, masks, max_sessions)
         #: N, the largest module budget K, and the condition the model was trained for
         self.num_budgets = int(manifest["num_budgets"])
         self.target_budget = int(manifest["target_budget"])
         self._logits_buffer = np.zeros((1, self.total_modules), np.float32)
         self._control_nodes = BoundSession(
             self.folder / CONTROL_NODES_FILE,
-            session_options(threads, prepack),
+            session_options(threads),
             self._inputs_bound,
             {"logits": self._value(self._logits_buffer)},
         )
@@ -79,7 +78,7 @@ class D2NNRuntime(MaskedActorRuntime):
         return self._choose()
 
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
-        """Build the session of the mask the control nodes keep on one state (if its pattern has a template)."""
+        """Bind the mask the control nodes keep on one state (if its pattern has a template)."""
         return self.prepare([self.choose(observation, task)], skip_missing=True)
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
@@ -91,5 +90,5 @@ class D2NNRuntime(MaskedActorRuntime):
     def __repr__(self) -> str:
         return (
             f"D2NNRuntime({str(self.folder)!r}, target_budget={self.target_budget}, {self.num_layers} x "
-            f"{self.num_modules} modules, {self.prepared} mask sessions)"
+            f"{self.num_modules} modules, {self.prepared} bound masks)"
         )

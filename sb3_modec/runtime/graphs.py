@@ -7,10 +7,11 @@ The actor's weights live once in a raw float32 file (:data:`WEIGHTS_FILE`); ever
 * the **selector graph**: pi_ms's scores of the N modules from ``(observation, task, k / N)`` (weights embedded);
 * a **template** per *count pattern* (the number of selected modules of each layer): the routing network, then one
   ``Gemm`` per selected module on the weights of its *slot*, and index tensors for the routing rows and columns of
-  the selected modules. The runtime turns a template into the graph of one mask by binding each slot to the
-  selected module's weights and the index tensors to the mask's (no weights are gathered or copied at run time);
+  the selected modules. Slots and index tensors are graph *inputs*: the runtime runs one session per template and
+  binds, per mask, each slot to the selected module's weights and the index tensors to the mask's (an
+  ``IOBinding`` per mask, bound once; no weights are gathered or copied at run time);
 * the **generic graph**: the dense masked pass (every module runs, the mask is an input), correct for any mask; the
-  runtime uses it only for a mask it has no specialised session for, and counts those calls.
+  runtime uses it only for a mask whose count pattern has no session, and counts those calls.
 
 The numbers are those of :class:`sb3_modec.nets.SoftModularNet`'s sparse pass: the same routing, the same
 renormalisation of routing weights over the active source modules, the same bypass of a layer with no module.
@@ -80,6 +81,8 @@ class GraphBuilder:
         self.layout = layout
         self.nodes: list[onnx.NodeProto] = []
         self.initializers: dict[str, onnx.TensorProto] = {}
+        #: Inputs the runtime binds per mask (a template's slots and index tensors), by name
+        self.bound_inputs: dict[str, onnx.ValueInfoProto] = {}
         self._count = 0
 
     def name(self, prefix: str) -> str:
@@ -114,6 +117,12 @@ class GraphBuilder:
             self.initializers[name] = tensor
         return name
 
+    def bound_input(self, name: str, shape: Sequence[int], elem_type: int = TensorProto.FLOAT) -> str:
+        """An input of the graph that the runtime binds per mask (declared once, however often it is read)."""
+        if name not in self.bound_inputs:
+            self.bound_inputs[name] = value_info(name, shape, elem_type)
+        return name
+
     def op(self, op_type: str, inputs: list[str], **attributes: object) -> str:
         output = self.name(op_type.lower())
         self.nodes.append(helper.make_node(op_type, inputs, [output], **attributes))
@@ -131,6 +140,7 @@ class GraphBuilder:
         return x
 
     def model(self, inputs: list[onnx.ValueInfoProto], outputs: list[onnx.ValueInfoProto], name: str) -> onnx.ModelProto:
+        inputs = [*inputs, *self.bound_inputs.values()]
         graph = helper.make_graph(self.nodes, name, inputs, outputs, list(self.initializers.values()))
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET_VERSION)], producer_name="sb3_modec")
         model.ir_version = IR_VERSION
@@ -275,22 +285,21 @@ def _template_routing(builder: GraphBuilder, plan: DeployedPlan, encoded: str) -
 def _routed(builder: GraphBuilder, step: MixingStep, head: dict[str, str], sources: str | list[str], prefix: str) -> str:
     """
     A mixing's routed inputs ReLU(P @ sources) (T, W), P the routing rows over the active sources: as they are
-    (``"full"``), a gather of rows (``"rows"``, bound ``{prefix}.rows``), or a softmax over the gathered logits of
-    the (target, source) pairs (``"subset"``, bound ``{prefix}.pairs`` (T, S, 2); the final mixing's
+    (``"full"``), a gather of rows (``"rows"``, bound input ``{prefix}.rows`` (T,)), or a softmax over the gathered
+    logits of the (target, source) pairs (``"subset"``, bound input ``{prefix}.pairs`` (T, S, 2); the final mixing's
     ``final.cols`` (S,)).
     """
     if step.mixing == "full":
         routing = head["probs"]
     elif step.mixing == "rows":
-        rows = builder.constant(np.arange(step.count, dtype=np.int64), f"{prefix}.rows")
+        rows = builder.bound_input(f"{prefix}.rows", [step.count], TensorProto.INT64)
         routing = builder.op("Gather", [head["probs"], rows])
     elif prefix == "final":
-        cols = builder.constant(np.arange(step.sources, dtype=np.int64), "final.cols")
+        cols = builder.bound_input("final.cols", [step.sources], TensorProto.INT64)
         routing = builder.op("Softmax", [builder.op("Gather", [head["logits"], cols], axis=1)], axis=-1)
     else:
-        pairs = np.stack(np.meshgrid(np.arange(step.targets), np.arange(step.sources), indexing="ij"), axis=-1)
-        gathered = builder.op("GatherND", [head["logits"], builder.constant(pairs.astype(np.int64), f"{prefix}.pairs")])
-        routing = builder.op("Softmax", [gathered], axis=-1)
+        pairs = builder.bound_input(f"{prefix}.pairs", [step.targets, step.sources, 2], TensorProto.INT64)
+        routing = builder.op("Softmax", [builder.op("GatherND", [head["logits"], pairs])], axis=-1)
     return builder.op("Relu", [builder.op("MatMul", [routing, _stack(builder, sources)])])
 
 
@@ -301,11 +310,12 @@ def template_graph(
     The batch-1 actor for every mask with these per-layer module counts, as :func:`sb3_modec.nets.deployed_pass.deployed_plan`
     lays it out: only the routing heads that a mixing needs, no mixing where a layer reads a single source.
 
-    Initializers the runtime binds per mask: ``l{l}.slot{i}.w`` / ``.b`` (the weights of the i-th selected module of
-    layer l; by default module i), ``l{l}.rows`` (a partial layer's selected modules: its routing rows),
+    Inputs the runtime binds per mask, besides ``observation`` and ``task``: ``l{l}.slot{i}.w`` / ``.b`` (the weights
+    of the i-th selected module of layer l), ``l{l}.rows`` (a partial layer's selected modules: its routing rows),
     ``l{l}.pairs`` ((target, source) index pairs of the routing logits when the previous layer is partial) and
-    ``final.cols`` (the last partial layer's modules). A layer's sources are its previous layer's module outputs
-    (or the M routed inputs a bypassed layer passes on); a mixing's routed inputs feed one module ``Gemm`` each.
+    ``final.cols`` (the last partial layer's modules); a template declares those its pattern reads. A layer's sources
+    are its previous layer's module outputs (or the M routed inputs a bypassed layer passes on); a mixing's routed
+    inputs feed one module ``Gemm`` each.
 
     :param layout: The weights file's layout
     :param counts: (c_1, ..., c_L), each in 0..M, at least one > 0
@@ -318,13 +328,17 @@ def template_graph(
     stream = builder.op("Relu", [encoded])
     heads = _template_routing(builder, plan, encoded)
 
+    weight_shapes = [layout.shape(f"mod{layer}.w")[1:] for layer in range(plan.num_layers)]
+    bias_shapes = [layout.shape(f"mod{layer}.b")[1:] for layer in range(plan.num_layers)]
+
     def run_modules(layer: int, inputs: list[str]) -> list[str]:
-        slots = [(f"l{layer}.slot{i}", i) for i in range(len(inputs))]
         return [
             builder.gemm(
-                x, builder.external(f"{slot}.w", f"mod{layer}.w", i), builder.external(f"{slot}.b", f"mod{layer}.b", i)
+                x,
+                builder.bound_input(f"l{layer}.slot{i}.w", weight_shapes[layer]),
+                builder.bound_input(f"l{layer}.slot{i}.b", bias_shapes[layer]),
             )
-            for x, (slot, i) in zip(inputs, slots, strict=True)
+            for i, x in enumerate(inputs)
         ]
 
     # sources: one vector (1, W), a (S, W) matrix of routed inputs, or a list of S module outputs (1, W)

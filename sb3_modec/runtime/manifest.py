@@ -15,7 +15,7 @@ from sb3_modec.common.json_files import read_json_file
 
 MANIFEST_FILE = "manifest.json"
 MANIFEST_FORMAT = "sb3-modec-runtime"
-MANIFEST_VERSION = 2  # 2: templates laid out by sb3_modec.nets.deployed_pass (routing pruned, logit pairs)
+MANIFEST_VERSION = 3  # 2: templates laid out by sb3_modec.nets.deployed_pass; 3: their slots and indices are inputs
 #: The methods with a runtime, as the manifest's ``method`` names them (``train.py --algo``)
 METHODS = ("modec", "dsnet", "rlaa", "d2nn", "drnet")
 

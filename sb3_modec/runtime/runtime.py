@@ -8,16 +8,20 @@ Design, and the measurement behind it (numbers in ``docs/results/latency_vs_k.md
 
 * A graph that gathers the selected module weights by index inputs copies the weights at every call and ran
   several times slower than graphs specialised for one mask; the dense masked pass does not fall with K at all. So every
-  mask gets its own ONNX Runtime session, in which each selected module is one ``Gemm`` on its own weights.
+  mask runs a graph in which each selected module is one ``Gemm`` on its own weights, read in place.
 * 2^N - 1 masks cannot all be held, and building a session during an episode is a stall of milliseconds. The
-  exported folder holds one small *template* graph per per-layer count pattern (624 for 4 x 4) whose weights are
-  external; a mask's session is the template with its slots bound to the selected modules' weights
-  (``SessionOptions.add_initializer``: one shared copy of the weights for every session, no copy at run time).
-  Sessions are built when the runtime is loaded, for the masks the export saw pi_ms pick on many states (or any
-  masks given), each run once so its first call during an episode is not slower than the next ones.
-* A mask without a session (one pi_ms did not pick on the export's states) runs the generic graph, the dense
-  masked pass: correct for any mask but as slow as the full net. Such calls are counted in :attr:`misses` and
-  warned about once; :meth:`ModularRuntime.prepare` adds sessions (e.g. for the masks seen since, between episodes).
+  exported folder holds one small *template* graph per per-layer count pattern (624 for 4 x 4) whose module slots
+  and routing indices are inputs; one session per pattern runs every mask of that pattern, each mask an
+  ``IOBinding`` of the session on the selected modules' weights (views of one shared copy, no copy at run time).
+  A binding per mask, not a session per mask (``SessionOptions.add_initializer``, as this runtime did before):
+  sessions are built when the runtime loads, for the patterns of the masks the export saw pi_ms pick on many
+  states (or of any masks given), and those masks are bound and run once, so their first call during an episode is
+  not slower than the next ones; a mask pi_ms did not pick on the export's states, of a pattern with a session, is
+  bound at its first call (tens of microseconds, counted in :attr:`late_bindings`) instead of running the dense
+  graph; and one session serving many masks stays warm in the caches (see the results page).
+* A mask of a pattern without a session runs the generic graph, the dense masked pass: correct for any mask but
+  as slow as the full net. Such calls are counted in :attr:`misses` and warned about once;
+  :meth:`ModularRuntime.prepare` adds sessions (e.g. for the masks seen since, between episodes).
 * pi_ms (a two-layer MLP of a few thousand multiply-adds) and its top-K run in numpy by default, or as the exported
   selector graph (scores and ``TopK``) with ``selector="onnx"``: the two measured within noise of each other (the
   "selector alone" lines of the results page), so the default keeps the step at one ONNX Runtime call.
@@ -72,12 +76,10 @@ class ModularRuntime(MaskedActorRuntime):
 
     :param folder: Folder written by ``python -m sb3_modec export``
     :param threads: ONNX Runtime intra-op threads (1: the deployment setting, and the fastest at batch 1)
-    :param masks: Masks to build sessions for when loading: ``None`` (default) the masks the export saw pi_ms pick,
-        or an iterable of (N,) 0/1 masks (``[]``: none, every call runs the generic graph until :meth:`prepare`)
-    :param max_sessions: At most this many mask sessions are held; :meth:`prepare` beyond it raises a ``ValueError``
+    :param masks: Masks to bind when loading: ``None`` (default) the masks the export saw pi_ms pick, or an
+        iterable of (N,) 0/1 masks (``[]``: none, every call runs the generic graph until :meth:`prepare`)
+    :param max_sessions: At most this many masks are bound; :meth:`prepare` beyond it raises a ``ValueError``
     :param selector: Where pi_ms's scores and top-K are computed: ``"numpy"`` (default) or ``"onnx"`` (the selector graph)
-    :param prepack: Let ONNX Runtime pack each session's ``Gemm`` weights into its own layout: faster wide modules,
-        but one packed copy of its selected modules' weights per session (off by default: one shared copy for all)
     """
 
     def __init__(
@@ -87,7 +89,6 @@ class ModularRuntime(MaskedActorRuntime):
         masks: Union[Iterable[np.ndarray], None] = None,
         max_sessions: int = 4096,
         selector: str = "numpy",
-        prepack: bool = False,
     ) -> None:
         if selector not in ("numpy", "onnx"):
             raise ValueError(f"selector must be 'numpy' or 'onnx', got {selector!r}")
@@ -95,7 +96,7 @@ class ModularRuntime(MaskedActorRuntime):
         manifest = load_manifest(folder)
         if layer_count(manifest, "sel") == 0:
             raise ValueError(f"{folder}: the weights hold no selector layers (sel0.w ...)")
-        super().__init__(folder, manifest, threads, masks, max_sessions, prepack)
+        super().__init__(folder, manifest, threads, masks, max_sessions)
         # The numpy selectors' buffers: each layer's input ends with a 1 that multiplies the bias row of its
         # weights (W stacked on b), so a layer is one np.dot, then the ReLU, in place
         inputs = self.observation_dim + self.num_tasks + 1  # (state, task, K / N)
@@ -231,5 +232,5 @@ class ModularRuntime(MaskedActorRuntime):
     def __repr__(self) -> str:
         return (
             f"ModularRuntime({str(self.folder)!r}, {self.num_layers} x {self.num_modules} modules, "
-            f"{self.prepared} mask sessions, threads={self.threads})"
+            f"{self.prepared} bound masks on {self.patterns} pattern sessions, threads={self.threads})"
         )

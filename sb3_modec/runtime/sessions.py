@@ -5,7 +5,8 @@
 * :class:`BoundSession`: a session whose inputs and outputs are bound once (``IOBinding``) to numpy buffers the
   runtime writes and reads in place: ``run_with_iobinding`` skips the per-call conversion of a feed dict (a few us
   of a step of tens), and the session is run twice when built, since the first runs allocate and an episode's
-  first call must not pay for that.
+  first call must not pay for that. :meth:`BoundSession.on` binds a session that already exists: one session can
+  carry several bindings (the masked actor's template session, one binding per mask).
 
 numpy and onnxruntime only (see :mod:`sb3_modec.runtime`).
 """
@@ -65,13 +66,42 @@ class BoundSession:
         inputs: dict[str, ort.OrtValue],
         outputs: dict[str, ort.OrtValue],
     ) -> None:
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        self.binding = self.session.io_binding()
+        self._bind(ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"]), inputs, outputs, WARM_RUNS)
+
+    @classmethod
+    def on(
+        cls,
+        session: ort.InferenceSession,
+        inputs: dict[str, ort.OrtValue],
+        outputs: dict[str, ort.OrtValue],
+        warm_runs: int = WARM_RUNS,
+    ) -> BoundSession:
+        """
+        A new binding of an existing session (the session is shared, not copied).
+
+        :param session: The session
+        :param inputs: Input name -> ``OrtValue`` (every input the session declares)
+        :param outputs: Output name -> ``OrtValue``
+        :param warm_runs: Runs when bound (0: none, for a binding made during a step)
+        """
+        bound = cls.__new__(cls)
+        bound._bind(session, inputs, outputs, warm_runs)
+        return bound
+
+    def _bind(
+        self,
+        session: ort.InferenceSession,
+        inputs: dict[str, ort.OrtValue],
+        outputs: dict[str, ort.OrtValue],
+        warm_runs: int,
+    ) -> None:
+        self.session = session
+        self.binding = session.io_binding()
         for name, value in inputs.items():
             self.binding.bind_ortvalue_input(name, value)
         for name, value in outputs.items():
             self.binding.bind_ortvalue_output(name, value)
-        for _ in range(WARM_RUNS):
+        for _ in range(warm_runs):
             self.run()
 
     def run(self) -> None:
