@@ -256,8 +256,8 @@ class MaskedActorRuntime(StepRuntime):
 
     def _run_actor(self, mask: np.ndarray) -> np.ndarray:
         """
-        The actor on the inputs in the buffers. A bool (N,) mask is looked up as it is: a mask with a session was
-        checked when the session was built, so only a mask without one (or of another type) is checked here.
+        The actor on the inputs in the buffers. A bool (N,) mask is looked up as it is: a bound mask was checked when
+        it was bound, so only a mask without a binding (or of another type) is checked here.
         """
         self.calls += 1
         exact = isinstance(mask, np.ndarray) and mask.dtype == bool and mask.shape == (self.total_modules,)
