@@ -450,7 +450,8 @@ def test_cells_count_the_steps_on_the_generic_graph(model):
 def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(model):
     """A calibration pass that found no session for its mask ran the generic graph: the session is built after the
     timed call (nothing extra runs before a timed pass) and the pass is timed again, so each sample is the pass later
-    steps run; a cell's step is not timed again."""
+    steps run; so is a pass whose mask was bound at that call (its pattern had a session); a cell's step is not timed
+    again."""
     from sb3_modec.devices import Device, load_device
     from sb3_modec.evaluation import run_cell
     from sb3_modec.evaluation.methods import Method, calibrate_method
@@ -474,10 +475,14 @@ def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(
     method, device = Method("MoDeC", model.policy, "ms"), MissRecorder()
     runtime = policy_runtime(model.policy)
     with no_sessions(runtime):
+        late_before = runtime.late_bindings
         calibration = calibrate_method(method, device, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=0)
         built = runtime.patterns  # a mask of a pattern met before is bound at its first call: no generic pass
         assert built > 0 and sum(device.missed) == built <= runtime.prepared  # one generic pass per pattern met
-        assert len(device.missed) == 16 * (2 + 2) + built  # warmup and sample rounds, plus one retiming per build
+        late = runtime.late_bindings - late_before  # masks of patterns met before (fixed seeds: 3 here)
+        retimed = built + late  # a pass on a new session, or on a mask bound at that call
+        assert late > 0
+        assert len(device.missed) == 16 * (2 + 2) + retimed  # warmup and sample rounds, plus one retiming each
         assert all(not device.missed[i + 1] for i, missed in enumerate(device.missed) if missed)  # retimed on it
         assert len(calibration.samples) == 32
     with no_sessions(runtime):

@@ -84,9 +84,10 @@ class EpisodeSteps:
     :param adapter: The method's device adapter (``None``: K from the observation); an
         :class:`~sb3_modec.devices.online_adapter.OnlineDeviceAdapter` is fed each step's latency
     :param build_sessions: A pass that ran the deployment runtime's generic graph (its configuration had no session)
-        builds the session and is timed again, so the step's latency is that of the pass later steps run (the
-        calibration does; a cell's pass without a session runs the generic graph, and is counted). Building it after
-        the timed call rather than before keeps the work before every timed pass a cell's
+        builds the session and is timed again, and so is a pass whose mask was bound at that call, so the step's
+        latency is that of the pass later steps run (the calibration does; a cell's pass without a session runs the
+        generic graph, and is counted). Building it after the timed call rather than before keeps the work before
+        every timed pass a cell's
     """
 
     def __init__(
@@ -119,9 +120,9 @@ class EpisodeSteps:
         step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
         infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
         step = self.method.step_pass(obs, device)
-        latency, generic = self._timed(step)
-        if generic and self.build_sessions and step.prepare_session() > 0:
-            latency, generic = self._timed(step)
+        latency, generic, bound_late = self._timed(step)
+        if self.build_sessions and (bound_late or (generic and step.prepare_session() > 0)):
+            latency, generic, bound_late = self._timed(step)
         if step.action is None:
             raise RuntimeError(f"device {device.label} did not run the pass")
         if self.online is not None:
@@ -135,12 +136,17 @@ class EpisodeSteps:
         self.done = bool(terminated or truncated)
         return StepRecord(step.cost.k, latency, step.cost.flops, infeasible, violated, generic)
 
-    def _timed(self, step: Any) -> tuple[float, Optional[bool]]:
-        """The pass's latency on the device, and whether it ran the generic graph (``None``: not on a runtime)."""
+    def _timed(self, step: Any) -> tuple[float, Optional[bool], bool]:
+        """
+        The pass's latency on the device, whether it ran the generic graph (``None``: not on a runtime), and whether
+        its mask was bound at this call (a masked actor's runtime: the binding is the first call's cost only).
+        """
         runtime = getattr(step, "runtime", None)
-        misses_before = None if runtime is None else runtime.misses
+        if runtime is None:
+            return self.device.latency_ms(step.cost, step), None, False
+        misses, late = runtime.misses, getattr(runtime, "late_bindings", 0)
         latency = self.device.latency_ms(step.cost, step)
-        return latency, None if misses_before is None else bool(runtime.misses > misses_before)
+        return latency, bool(runtime.misses > misses), bool(getattr(runtime, "late_bindings", 0) > late)
 
 
 @contextmanager
