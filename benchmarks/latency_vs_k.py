@@ -148,9 +148,10 @@ def first_calls(
         warnings.simplefilter("ignore")  # the generic graph's warning, expected here
         for k, k_masks in masks.items():
             for mask in k_masks:
-                if np.array_equal(sibling(mask, num_layers), mask):
+                other = sibling(mask, num_layers)
+                if np.array_equal(other, mask):
                     continue
-                late.prepare([sibling(mask, num_layers)])
+                late.prepare([other])
                 for name, runner in (("late", late), ("bound", late), ("generic", bare)):
                     start = time.perf_counter()
                     runner.run_actor(observation, task, mask)

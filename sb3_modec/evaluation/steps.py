@@ -144,9 +144,9 @@ class EpisodeSteps:
         runtime = getattr(step, "runtime", None)
         if runtime is None:
             return self.device.latency_ms(step.cost, step), None, False
-        misses, late = runtime.misses, getattr(runtime, "late_bindings", 0)
+        misses, late = runtime.misses, runtime.late_bindings
         latency = self.device.latency_ms(step.cost, step)
-        return latency, bool(runtime.misses > misses), bool(getattr(runtime, "late_bindings", 0) > late)
+        return latency, runtime.misses > misses, runtime.late_bindings > late
 
 
 @contextmanager

@@ -49,9 +49,12 @@ class StepRuntime(ABC):
         self.observation_dim = int(manifest["observation_dim"])
         self.num_tasks = int(manifest["num_tasks"])
         self.action_dim = int(manifest["action_dim"])
-        #: Calls that found no specialised session for their configuration and ran a generic (dense) graph, as slow
+        #: Calls that found no session for their configuration and ran a generic (dense) graph, as slow
         #: as the full net (stays 0 in a runtime with a session for every configuration, as DS-Net's and RL-AA's)
         self.misses = 0
+        #: Calls whose configuration was bound to its session at that call, the binding's cost in that call only
+        #: (a masked actor's new mask of a pattern with a session; stays 0 in the other runtimes)
+        self.late_bindings = 0
         self._keep_alive: list[ort.OrtValue] = []  # values ONNX Runtime reads in place must outlive the sessions
         self._observation_buffer = np.zeros((1, self.observation_dim), np.float32)
         self._task_buffer = np.zeros((1, self.num_tasks), np.float32)

@@ -108,17 +108,14 @@ class MaskedActorRuntime(StepRuntime):
             ]
             for layer in range(self.num_layers)
         ]
-        # the session of each count pattern's template, and the binding of each (N,) bool mask, by the mask's bytes
-        self._pattern_sessions: dict[str, ort.InferenceSession] = {}
+        # each count pattern's template session with its input names, and each (N,) bool mask's binding, by its bytes
+        self._pattern_sessions: dict[str, tuple[ort.InferenceSession, list[str]]] = {}
         self._bindings: dict[bytes, BoundSession] = {}
-        self._pattern_inputs: dict[str, list[str]] = {}  # the input names of each pattern session
         self._generic = ort.InferenceSession(
             str(self.folder / GENERIC_FILE), self._options(), providers=["CPUExecutionProvider"]
         )
         #: The masks of the calls counted in :attr:`misses` (no pattern session: the generic graph ran)
         self.missed_masks: set[str] = set()
-        #: Masks bound at their first call (their pattern's session was built, the mask was not prepared)
-        self.late_bindings = 0
         self.calls = 0
         self._warned = False
         observation = np.zeros((1, self.observation_dim), np.float32)
@@ -197,8 +194,11 @@ class MaskedActorRuntime(StepRuntime):
             bound += 1
         return bound
 
-    def _pattern_session(self, pattern: str) -> ort.InferenceSession:
-        """The session of a count pattern's template (built at its first use), reading the shared initializers."""
+    def _pattern_session(self, pattern: str) -> tuple[ort.InferenceSession, list[str]]:
+        """
+        The session of a count pattern's template (built at its first use), reading the shared initializers, and the
+        names of its inputs.
+        """
         if pattern not in self._pattern_sessions:
             if pattern not in self.manifest["templates"]:
                 raise ValueError(f"the export has no template for the per-layer module counts {pattern}")
@@ -207,8 +207,7 @@ class MaskedActorRuntime(StepRuntime):
                 options.add_initializer(name, value)
             path = self.folder / self.manifest["templates"][pattern]
             session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-            self._pattern_inputs[pattern] = [graph_input.name for graph_input in session.get_inputs()]
-            self._pattern_sessions[pattern] = session
+            self._pattern_sessions[pattern] = (session, [graph_input.name for graph_input in session.get_inputs()])
         return self._pattern_sessions[pattern]
 
     def _bind(self, mask: np.ndarray, pattern: str, warm_runs: int) -> BoundSession:
@@ -232,7 +231,7 @@ class MaskedActorRuntime(StepRuntime):
             previous = selected if partial else None
         if previous is not None:
             indices["final.cols"] = previous
-        session, declared = self._pattern_session(pattern), self._pattern_inputs[pattern]
+        session, declared = self._pattern_session(pattern)
         for name in declared:  # a template declares the indices its pattern reads
             if name in indices:
                 inputs[name] = self._value(indices[name].astype(np.int64, copy=False))
