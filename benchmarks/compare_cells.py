@@ -1,7 +1,8 @@
 """
 Which cells of an ``evaluate`` report a method wins, and whether each method's FLOPs fall with the budget.
 
-Reads the ``results.json`` that ``python -m sb3_modec evaluate --output DIR`` writes and prints Markdown:
+Reads the ``results.json`` that ``python -m sb3_modec evaluate --output DIR`` writes (or it gzipped,
+``results.json.gz``, as the results pages keep it) and prints Markdown:
 
 - per (device, budget) row: the reference method's success rate against every other method's, and whether it
   beats each (strictly higher success rate), ties, or loses; a cell without episodes (``-`` infeasible, ``no model``)
@@ -9,12 +10,13 @@ Reads the ``results.json`` that ``python -m sb3_modec evaluate --output DIR`` wr
 - per (device, method): the mean FLOPs at each budget, and whether they fall with the budget (non-increasing as
   the budget decreases, within :data:`TOLERANCE`, and lower at the lowest budget than at the highest).
 
-Usage: ``python benchmarks/compare_cells.py docs/results/baselines_toy/results.json --reference MoDeC``
+Usage: ``python benchmarks/compare_cells.py docs/results/baselines_toy/results.json.gz --reference MoDeC``
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 from itertools import pairwise
 from pathlib import Path
@@ -68,10 +70,12 @@ def summarise(data: dict[str, Any], reference: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("results", help="results.json of an evaluate run")
+    parser.add_argument("results", help="results.json (or results.json.gz) of an evaluate run")
     parser.add_argument("--reference", default="MoDeC", help="the method compared with the others")
     args = parser.parse_args()
-    print(summarise(json.loads(Path(args.results).read_text()), args.reference))
+    path = Path(args.results)
+    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+    print(summarise(json.loads(text), args.reference))
 
 
 if __name__ == "__main__":
