@@ -253,6 +253,10 @@ def test_drnet_runtime_matches_predict_and_the_gates(drnet):
         for obs in env_observations(8):
             np.testing.assert_allclose(generic.predict(obs), model.predict(obs, deterministic=True)[0], atol=1e-5)
     assert generic.misses == 8 * runtime.num_cells
+    assert generic.prepare_missed() == len(generic.missed) > 0  # between episodes: a session per missed cell pattern
+    for obs in env_observations(8):  # the same states: every cell pass on its session now
+        generic.predict(obs)
+    assert generic.misses == 8 * runtime.num_cells
     with pytest.raises(ValueError, match=r"K must be in 1\.\.16"):
         runtime.act(obs["observation"], obs["task"], 17)
 

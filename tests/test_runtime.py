@@ -47,17 +47,20 @@ def env_observations(n: int, num_modules: int = 16, seed: int = 0) -> list[dict[
 
 @contextmanager
 def no_sessions(runtime: ModularRuntime) -> Iterator[None]:
-    """The runtime without its pattern sessions and bindings inside the block (restored after it)."""
-    saved = dict(runtime._bindings), dict(runtime._pattern_sessions)
+    """The runtime without its pattern sessions, bindings and record of missed masks inside the block (restored after)."""
+    saved = dict(runtime._bindings), dict(runtime._pattern_sessions), set(runtime.missed_masks)
     runtime._bindings.clear()
     runtime._pattern_sessions.clear()
+    runtime.missed_masks.clear()
     try:
         yield
     finally:
         runtime._bindings.clear()
         runtime._pattern_sessions.clear()
+        runtime.missed_masks.clear()
         runtime._bindings.update(saved[0])
         runtime._pattern_sessions.update(saved[1])
+        runtime.missed_masks.update(saved[2])
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +97,9 @@ def test_runtime_matches_predict_over_observations_and_k(model, exported):
             bare.predict(observations[0]), model.predict(observations[0], deterministic=True)[0], atol=1e-5
         )
     assert bare.misses == 1 and bare.missed_masks == {mask_key(masks[0])}
+    assert bare.prepare_missed() == 1 and bare.prepare_missed() == 0  # bound once (between episodes)
+    np.testing.assert_allclose(bare.predict(observations[0]), model.predict(observations[0], deterministic=True)[0], atol=1e-5)
+    assert bare.misses == 1  # its session ran
     np.testing.assert_allclose(
         runtime.full_action(observations[0]["observation"], observations[0]["task"]),
         model.policy.predict({**observations[0], "budget": np.array([16, 0.0], np.float32)}, deterministic=True)[0],
@@ -422,7 +428,8 @@ def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_p
 
 def test_cells_count_the_steps_on_the_generic_graph(model):
     """A cell on host:onnx reports how many of its steps found no session and ran the generic graph (and the
-    report shows it): 0 while the mask has its session, every step once it has none; a simulated cell has no count."""
+    report shows it): 0 while the mask has its session, every step of an episode once it has none, and none after
+    it (the runtime builds the session between episodes); a simulated cell has no count."""
     from sb3_modec.devices import load_device
     from sb3_modec.evaluation import run_cell
     from sb3_modec.evaluation.methods import Method
@@ -435,9 +442,13 @@ def test_cells_count_the_steps_on_the_generic_graph(model):
     with_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)  # K = N: the full mask's session
     with no_sessions(runtime):
         without_sessions = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
+    with no_sessions(runtime):  # the full mask's session is built after the first episode, before the second
+        two_episodes = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 2)
+        assert runtime.prepared == 1 and runtime.patterns == 1
     simulated = run_cell(method, load_device("orin"), make_modec_env(ENV_ID), 100.0, 1)
     assert with_sessions.generic_steps == 0 and with_sessions.steps > 0
     assert without_sessions.generic_steps == without_sessions.steps > 0
+    assert two_episodes.generic_steps == without_sessions.steps < two_episodes.steps  # the first episode's steps only
     assert simulated.generic_steps is None and without_sessions.to_dict()["generic_steps"] == without_sessions.steps
     labels = [without_sessions.device, simulated.device]
     results = ConstrainedResults(

@@ -182,11 +182,13 @@ def _run_episodes(
     steps = EpisodeSteps(method, device, env, adapter)
     successes, returns, records = [], [], []
     steps.reset(seed)
-    for _ in range(n_episodes):
+    for episode in range(n_episodes):
         while not steps.done:
             records.append(steps.step())
         successes.append(episode_success(steps.info))
         returns.append(steps.episode_return)
+        if episode < n_episodes - 1:
+            steps.prepare_missed()
         steps.reset()
         if progress is not None:
             progress.update(1)

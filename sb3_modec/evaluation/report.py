@@ -200,7 +200,7 @@ def markdown_report(results: ConstrainedResults, command: Optional[str] = None, 
         lines.append(f"- **{label}**: {description}.{derived}")
     generic = (
         " (Generic: its steps on the deployment runtime's generic graph, a configuration without a specialised "
-        "session, as slow as the full net)"
+        "session, as slow as the full net; the runtime builds the missing sessions between episodes)"
         if ran_on_runtime(results)
         else ""
     )

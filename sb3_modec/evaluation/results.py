@@ -103,7 +103,8 @@ class CellResult:
     :param model: The model of a per-condition method that ran the cell (``"target_budget=8"``)
     :param generic_steps: Steps whose pass found no specialised session on the deployment runtime and ran its
         generic (dense) graph, as slow as the full net: the first thing to look at when a host cell violates its
-        budget (``None``: the passes did not run on a runtime)
+        budget (``None``: the passes did not run on a runtime). Between episodes the runtime builds the sessions of
+        the configurations that missed, so these are the steps of configurations first met in their episode
     :param note: Why a cell without episodes has none, shown in the tables (``"no model"``: no model of a
         per-condition method fits the budget); ``None``: the budget is infeasible (``-``)
     """

@@ -106,11 +106,22 @@ class EpisodeSteps:
         self.zero_action = np.clip(np.zeros(action_space.shape, dtype=action_space.dtype), action_space.low, action_space.high)
         self.observation: dict[str, np.ndarray] = {}
         self.previous, self.done, self.episode_return, self.info = self.zero_action, True, 0.0, {}
+        self._runtime: Any = None  # the deployment runtime the last step ran on (None: not on a runtime)
 
     def reset(self, seed: Optional[int] = None) -> None:
         """Start an episode (``seed``: the env's seed, for the first one)."""
         self.observation, _ = self.env.reset(seed=seed)
         self.previous, self.done, self.episode_return, self.info = self.zero_action, False, 0.0, {}
+
+    def prepare_missed(self) -> int:
+        """
+        Between episodes: the runtime the steps ran on builds the sessions of the configurations that ran its generic
+        graph (:meth:`~sb3_modec.runtime.base.StepRuntime.prepare_missed`), as a deployed controller does while no
+        episode runs; a cell's steps on the generic graph are then those of configurations first met in an episode.
+
+        :return: how many sessions were built (0 off a runtime)
+        """
+        return 0 if self._runtime is None else self._runtime.prepare_missed()
 
     def step(self) -> StepRecord:
         """Run one step of the current episode."""
@@ -141,7 +152,7 @@ class EpisodeSteps:
         The pass's latency on the device, whether it ran the generic graph (``None``: not on a runtime), and whether
         its mask was bound at this call (a masked actor's runtime: the binding is the first call's cost only).
         """
-        runtime = getattr(step, "runtime", None)
+        runtime = self._runtime = getattr(step, "runtime", None)
         if runtime is None:
             return self.device.latency_ms(step.cost, step), None, False
         misses, late = runtime.misses, runtime.late_bindings

@@ -95,6 +95,15 @@ class StepRuntime(ABC):
         :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)`` returns
         """
 
+    def prepare_missed(self) -> int:
+        """
+        Build the sessions of the configurations whose calls ran the generic graph (:attr:`misses`), as a deployment
+        does between episodes; later calls of them run their own session.
+
+        :return: how many were built (0 here: a runtime with a session for every configuration misses none)
+        """
+        return 0
+
     def predict(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """:meth:`act` on the package's Dict observation, K read from ``observation["budget"][0]``."""
         return self.act(observation["observation"], observation["task"], observation_k(observation))

@@ -184,6 +184,10 @@ class DRNetRuntime(StepRuntime):
             built += 1
         return built
 
+    def prepare_missed(self) -> int:
+        """Build the sessions of :attr:`missed`'s (cell, pattern)s; return how many were built."""
+        return self.prepare(sorted(self.missed), skip_missing=True)
+
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
         """Build the sessions the pass on one state runs (for patterns with a template); return how many were built."""
         gates = self.choose(observation, task)

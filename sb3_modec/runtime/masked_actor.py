@@ -194,6 +194,10 @@ class MaskedActorRuntime(StepRuntime):
             bound += 1
         return bound
 
+    def prepare_missed(self) -> int:
+        """Bind the masks of :attr:`missed_masks` (building their patterns' sessions); return how many were bound."""
+        return self.prepare(sorted(self.missed_masks), skip_missing=True)
+
     def _pattern_session(self, pattern: str) -> tuple[ort.InferenceSession, list[str]]:
         """
         The session of a count pattern's template (built at its first use), reading the shared initializers, and the
