@@ -471,16 +471,17 @@ def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(
     class MissRecorder(Device):
         def __init__(self) -> None:
             super().__init__(name="host-onnx", simulated=False)
-            self.inner, self.runs_runtime, self.threads, self.missed = load_device("host:onnx"), True, 1, []
+            self.inner, self.runs_runtime, self.threads, self.missed, self.late = load_device("host:onnx"), True, 1, [], []
 
         @property
         def description(self) -> str:
             return self.inner.description
 
         def latency_ms(self, cost, run_pass):
-            before = run_pass.runtime.misses
+            before, late = run_pass.runtime.misses, run_pass.runtime.late_bindings
             latency = self.inner.latency_ms(cost, run_pass)
             self.missed.append(run_pass.runtime.misses > before)
+            self.late.append(run_pass.runtime.late_bindings > late)
             return latency
 
     method, device = Method("MoDeC", model.policy, "ms"), MissRecorder()
@@ -490,9 +491,9 @@ def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(
         calibration = calibrate_method(method, device, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=0)
         built = runtime.patterns  # a mask of a pattern met before is bound at its first call: no generic pass
         assert built > 0 and sum(device.missed) == built <= runtime.prepared  # one generic pass per pattern met
-        late = runtime.late_bindings - late_before  # masks of patterns met before (fixed seeds: 3 here)
+        late = sum(device.late)  # timed calls that bound a mask of a pattern met before
         retimed = built + late  # a pass on a new session, or on a mask bound at that call
-        assert late > 0
+        assert late > 0 and runtime.late_bindings - late_before >= late  # (or in an episode's untimed first pass)
         assert len(device.missed) == 16 * (2 + 2) + retimed  # warmup and sample rounds, plus one retiming each
         assert all(not device.missed[i + 1] for i, missed in enumerate(device.missed) if missed)  # retimed on it
         assert len(calibration.samples) == 32
@@ -500,3 +501,18 @@ def test_calibration_builds_a_missing_session_after_the_pass_and_times_it_again(
         device.missed = []
         cell = run_cell(method, device, make_modec_env(ENV_ID), 100.0, 1)
         assert cell.generic_steps == cell.steps == len(device.missed) and not runtime.patterns
+
+
+def test_an_episodes_first_pass_runs_once_untimed_on_the_runtime(model):
+    """A cell on host:onnx warms the runtime on each episode's first observation (one untimed pass, then the timed
+    one), as a controller does before its control clock starts: one extra runtime call per episode, not per step."""
+    from sb3_modec.devices import load_device
+    from sb3_modec.evaluation import run_cell
+    from sb3_modec.evaluation.methods import Method
+    from sb3_modec.evaluation.runtime_pass import policy_runtime
+
+    method = Method("MoDeC", model.policy, "ms")
+    runtime = policy_runtime(model.policy)
+    calls = runtime.calls
+    cell = run_cell(method, load_device("host:onnx"), make_modec_env(ENV_ID), 100.0, 2)
+    assert cell.steps > 2 and runtime.calls - calls == cell.steps + 2

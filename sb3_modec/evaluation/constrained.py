@@ -18,7 +18,9 @@ per-condition baseline's model is chosen per cell):
 3. **Violations** (the paper's CARLA protocol): a step whose latency exceeds its budget c is a violation and the *previous*
    action (the one applied at the previous step) is applied instead. A violation at the first step of an episode
    applies the zero action, clipped into the action space: there is no previous action, and zero is "no command"
-   for the package's envs.
+   for the package's envs. On a deployment runtime, an episode's first pass runs once untimed before its timed call
+   (:class:`~sb3_modec.evaluation.steps.EpisodeSteps`): the first observation comes with the reset, before the
+   control clock starts, and a deployed controller warms its sessions on it.
 
 A budget is a number of ms, or a :class:`~sb3_modec.common.budgets.MovingBudget` (a schedule or a bounded random
 walk, e.g. ``moving_budgets=["walk"]``): then every step has its own budget (the one its observation carries), the

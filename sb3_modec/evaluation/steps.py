@@ -78,6 +78,13 @@ class EpisodeSteps:
     device, the action (the previous one after a violation; the zero action, clipped, at an episode's first step),
     the env's step. :attr:`done`, :attr:`info` and :attr:`episode_return` describe the current episode.
 
+    At an episode's first step, a pass on a deployment runtime runs once untimed before its timed call, as a deployed
+    controller runs its policy on the observation the reset returns before the control clock starts: a new
+    episode's task selects masks (and sessions, weights) that the previous episode's steps left out of the caches,
+    and its first pass was the slow one (``docs/results/comparison_toy.md``, host rows). Every method on a runtime is
+    warmed alike, in the calibration's episodes as in a cell's; the eager path is not (its passes run the same code
+    at every step).
+
     :param method: The method, with its selector and ``adapter`` set (``method.using``)
     :param device: The device timing (or modelling) each pass
     :param env: Env with MoDeC's Dict observation, its budget set
@@ -107,11 +114,13 @@ class EpisodeSteps:
         self.observation: dict[str, np.ndarray] = {}
         self.previous, self.done, self.episode_return, self.info = self.zero_action, True, 0.0, {}
         self._runtime: Any = None  # the deployment runtime the last step ran on (None: not on a runtime)
+        self._first_step = False  # the next step is its episode's first
 
     def reset(self, seed: Optional[int] = None) -> None:
         """Start an episode (``seed``: the env's seed, for the first one)."""
         self.observation, _ = self.env.reset(seed=seed)
         self.previous, self.done, self.episode_return, self.info = self.zero_action, False, 0.0, {}
+        self._first_step = True
 
     def prepare_missed(self) -> int:
         """
@@ -131,6 +140,9 @@ class EpisodeSteps:
         step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
         infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
         step = self.method.step_pass(obs, device)
+        if self._first_step and getattr(step, "runtime", None) is not None:
+            step()  # untimed: the controller warms its sessions on the reset's observation (see the class docstring)
+        self._first_step = False
         latency, generic, bound_late = self._timed(step)
         if self.build_sessions and (bound_late or (generic and step.prepare_session() > 0)):
             latency, generic, bound_late = self._timed(step)
