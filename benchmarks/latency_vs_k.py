@@ -12,7 +12,11 @@ calls took 1.5-3x as long as in a loop of their own.) Each K's masks are distinc
 once per round: K = N has a single mask, and running it once per mask slot (``--masks-per-k`` times a round, as the
 first versions of this script did) kept its session warmer than any other K's, which made K = N look cheaper than
 K = N - 1 (width 64: 65 against 111 us per call in a run of that version; in a loop of their own the two sessions
-took the same time). Each cell is the median over rounds x that K's masks.
+took the same time). The columns run in an order drawn afresh each round (with the full net's deployed pass and the
+selectors as blocks of their own): in a fixed order, the first column to touch a round's bindings ran them cold after
+the previous round's eager column and the next one ran the same bindings warm (width 64, 8 masks per K: 56 against
+31 us per call at K = 8, and the other way round with the two columns swapped;
+``docs/results/latency_vs_k_rerun_fast_vm.md``). Each cell is the median over rounds x that K's masks.
 """
 
 from __future__ import annotations
@@ -214,24 +218,30 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                 warm = round_index < 5
                 pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
                 order = [pairs[i] for i in rng.permutation(len(pairs))]
-                for column, call in calls.items():  # one column at a time (see the module docstring)
+                blocks = [*calls, "full", "selectors"]
+                for block in (blocks[i] for i in rng.permutation(len(blocks))):  # see the module docstring
+                    if block == "full":
+                        start = time.perf_counter()
+                        runtime.full_action(observation, task)
+                        if not warm:
+                            full_timings.append(time.perf_counter() - start)
+                        continue
+                    if block == "selectors":
+                        for name, chooser in (("numpy", runtime), ("onnx", onnx_selector)):
+                            start = time.perf_counter()
+                            chooser.select(observation, task, n // 4)
+                            if not warm:
+                                selector_timings[name].append(time.perf_counter() - start)
+                        continue
+                    call = calls[block]  # one column at a time
                     for k, index in order:
-                        if column == "deployed" and index > 0:
+                        if block == "deployed" and index > 0:
                             continue
                         start = time.perf_counter()
                         call(k, index)
                         elapsed = time.perf_counter() - start
                         if not warm:
-                            timings[column][k].append(elapsed)
-                start = time.perf_counter()
-                runtime.full_action(observation, task)
-                if not warm:
-                    full_timings.append(time.perf_counter() - start)
-                for name, chooser in (("numpy", runtime), ("onnx", onnx_selector)):
-                    start = time.perf_counter()
-                    chooser.select(observation, task, n // 4)
-                    if not warm:
-                        selector_timings[name].append(time.perf_counter() - start)
+                            timings[block][k].append(elapsed)
         assert runtime.misses == 0 and runtime.late_bindings == 0
         unprepared = first_calls(folder, masks, observation, task, net.num_layers)
     medians = {
@@ -372,7 +382,8 @@ def main() -> None:
         "",
         f"{args.masks_per_k} random masks drawn per K, repeats dropped (K = N: one mask); each cell is the median of "
         f"{args.rounds} rounds x that K's masks; in every round each column runs all its calls in a row (in a shuffled "
-        "order of the (K, mask) pairs, each mask once), as a control loop runs its policy, and the columns take turns.",
+        "order of the (K, mask) pairs, each mask once), as a control loop runs its policy, and the columns take turns "
+        "in an order drawn afresh each round (the full net's deployed pass and the selectors as blocks of their own).",
         "",
         "Targets (for the deployment runtime): latency(K = N/4) <= 1.3 x (FLOPs ratio) x latency(K = N) at widths 256 "
         "and 1024; the median monotone in K (each K's at most 1.05 x the next K's); latency(K = N) <= 1.5 x the floor at "
