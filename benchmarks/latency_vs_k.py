@@ -37,6 +37,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -214,34 +215,38 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                 "floor": lambda k, index: floor_call(x, floor_weights[k][index]),
                 "deployed": lambda k, index: runtime.act(observation, task, k),  # pi_ms + the actor on its mask
             }
-            for round_index in range(rounds + 5):  # 5 warm-up rounds
-                warm = round_index < 5
-                pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
+
+            def run_column(column: str, order: list[tuple[int, int]], keep: bool) -> None:
+                """One column's calls in a row, in the round's order of the (K, mask) pairs (deployed: once per K)."""
+                call = calls[column]
+                for k, index in order:
+                    if column == "deployed" and index > 0:
+                        continue
+                    start = time.perf_counter()
+                    call(k, index)
+                    elapsed = time.perf_counter() - start
+                    if keep:
+                        timings[column][k].append(elapsed)
+
+            def run_full(order: list[tuple[int, int]], keep: bool) -> None:
+                start = time.perf_counter()
+                runtime.full_action(observation, task)
+                if keep:
+                    full_timings.append(time.perf_counter() - start)
+
+            def run_selectors(order: list[tuple[int, int]], keep: bool) -> None:
+                for name, chooser in (("numpy", runtime), ("onnx", onnx_selector)):
+                    start = time.perf_counter()
+                    chooser.select(observation, task, n // 4)
+                    if keep:
+                        selector_timings[name].append(time.perf_counter() - start)
+
+            blocks = [*(partial(run_column, column) for column in calls), run_full, run_selectors]
+            pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
+            for round_index in range(rounds + 5):  # 5 warm-up rounds, not kept
                 order = [pairs[i] for i in rng.permutation(len(pairs))]
-                blocks = [*calls, "full", "selectors"]
-                for block in (blocks[i] for i in rng.permutation(len(blocks))):  # see the module docstring
-                    if block == "full":
-                        start = time.perf_counter()
-                        runtime.full_action(observation, task)
-                        if not warm:
-                            full_timings.append(time.perf_counter() - start)
-                        continue
-                    if block == "selectors":
-                        for name, chooser in (("numpy", runtime), ("onnx", onnx_selector)):
-                            start = time.perf_counter()
-                            chooser.select(observation, task, n // 4)
-                            if not warm:
-                                selector_timings[name].append(time.perf_counter() - start)
-                        continue
-                    call = calls[block]  # one column at a time
-                    for k, index in order:
-                        if block == "deployed" and index > 0:
-                            continue
-                        start = time.perf_counter()
-                        call(k, index)
-                        elapsed = time.perf_counter() - start
-                        if not warm:
-                            timings[block][k].append(elapsed)
+                for block in rng.permutation(len(blocks)):  # an order drawn per round (see the module docstring)
+                    blocks[block](order, round_index >= 5)
         assert runtime.misses == 0 and runtime.late_bindings == 0
         unprepared = first_calls(folder, masks, observation, task, net.num_layers)
     medians = {

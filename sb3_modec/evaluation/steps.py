@@ -140,12 +140,13 @@ class EpisodeSteps:
         step_budget = float(obs["budget"][1])  # this step's own budget, as the policy sees it
         infeasible = adapter is not None and bool(adapter.below_minimum(step_budget))
         step = self.method.step_pass(obs, device)
-        if self._first_step and getattr(step, "runtime", None) is not None:
+        runtime = self._runtime = getattr(step, "runtime", None)
+        if self._first_step and runtime is not None:
             step()  # untimed: the controller warms its sessions on the reset's observation (see the class docstring)
         self._first_step = False
-        latency, generic, bound_late = self._timed(step)
+        latency, generic, bound_late = self._timed(step, runtime)
         if self.build_sessions and (bound_late or (generic and step.prepare_session() > 0)):
-            latency, generic, bound_late = self._timed(step)
+            latency, generic, bound_late = self._timed(step, runtime)
         if step.action is None:
             raise RuntimeError(f"device {device.label} did not run the pass")
         if self.online is not None:
@@ -159,12 +160,14 @@ class EpisodeSteps:
         self.done = bool(terminated or truncated)
         return StepRecord(step.cost.k, latency, step.cost.flops, infeasible, violated, generic)
 
-    def _timed(self, step: Any) -> tuple[float, Optional[bool], bool]:
+    def _timed(self, step: Any, runtime: Any) -> tuple[float, Optional[bool], bool]:
         """
         The pass's latency on the device, whether it ran the generic graph (``None``: not on a runtime), and whether
         its mask was bound at this call (a masked actor's runtime: the binding is the first call's cost only).
+
+        :param step: The step's pass
+        :param runtime: The deployment runtime it runs on (``None``: not on a runtime)
         """
-        runtime = self._runtime = getattr(step, "runtime", None)
         if runtime is None:
             return self.device.latency_ms(step.cost, step), None, False
         misses, late = runtime.misses, runtime.late_bindings
