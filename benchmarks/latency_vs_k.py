@@ -14,9 +14,8 @@ first versions of this script did) kept its session warmer than any other K's, w
 K = N - 1 (width 64: 65 against 111 us per call in a run of that version; in a loop of their own the two sessions
 took the same time). The columns run in an order drawn afresh each round (with the full net's deployed pass and the
 selectors as blocks of their own): in a fixed order, the first column to touch a round's bindings ran them cold after
-the previous round's eager column and the next one ran the same bindings warm (width 64, 8 masks per K: 56 against
-31 us per call at K = 8, and the other way round with the two columns swapped;
-``docs/results/latency_vs_k_rerun_fast_vm.md``). Each cell is the median over rounds x that K's masks.
+the previous round's eager column and the next one ran the same bindings warm, and the other way round with the two
+columns swapped (``docs/results/latency_vs_k_rerun_fast_vm.md``). Each cell is the median over rounds x that K's masks.
 """
 
 from __future__ import annotations
