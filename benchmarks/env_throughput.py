@@ -145,7 +145,7 @@ def train_speed(
     seed: int,
     phases: list[str],
     ims_train_freq: int,
-    rg_batch_size: int | None = None,
+    rg_batch_sizes: list[int] | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
     """Median training steps/s of MoDeC (per phase) and SAC on the wrapped env, plus the actors' multiply-adds."""
@@ -153,7 +153,7 @@ def train_speed(
     variants = {f"MoDeC {phase}": PHASES[phase] for phase in phases}
     if "joint" in phases and ims_train_freq > 1:
         variants[f"MoDeC joint f{ims_train_freq}"] = dict(PHASES["joint"], ims_train_freq=ims_train_freq)
-    if "joint" in phases and rg_batch_size is not None:
+    for rg_batch_size in (rg_batch_sizes or []) if "joint" in phases else []:
         name = f"MoDeC joint f{ims_train_freq}-rg{rg_batch_size}"
         variants[name] = dict(PHASES["joint"], ims_train_freq=ims_train_freq, rg_batch_size=rg_batch_size)
     models: dict[str, Any] = {
@@ -339,7 +339,11 @@ def main() -> None:
         "--ims-train-freq", type=int, default=4, help="also time the joint phase with this ims_train_freq (1: skip)"
     )
     parser.add_argument(
-        "--rg-batch-size", type=int, default=None, help="also time that joint phase with L_RG on this minibatch size"
+        "--rg-batch-size",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also time that joint phase with L_RG on each of these minibatch sizes",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
