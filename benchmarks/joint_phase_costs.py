@@ -104,8 +104,26 @@ def median_ms(function: Callable[[], Any], repeats: int) -> float:
     return statistics.median(times)
 
 
-def pass_costs(model: MoDeC, repeats: int) -> list[tuple[str, float, float]]:
-    """(part, ms per call, ms of its module products) on inputs captured from the model's joint phase."""
+def module_rows(pairs: th.Tensor, num_layers: int, num_modules: int) -> tuple[int, int]:
+    """
+    Module-rows (a module run on a row) of a pass over distinct (state, mask) pairs, and how many there would be if
+    rows that share their state and their mask up to layer l ran layer l once (a prefix trie).
+
+    :param pairs: (P, 1 + N) distinct rows: the state's index, then the mask
+    """
+    as_run = int(pairs[:, 1:].sum())
+    shared = 0
+    for layer in range(num_layers):
+        end = 1 + num_modules * (layer + 1)
+        shared += int(th.unique(pairs[:, :end], dim=0)[:, end - num_modules :].sum())
+    return as_run, shared
+
+
+def pass_costs(model: MoDeC, repeats: int) -> tuple[list[tuple[str, float, float]], tuple[float, float]]:
+    """
+    (part, ms per call, ms of its module products) on inputs captured from the model's joint phase, and the mean
+    module-rows per update of the rewards' pass as run and with a prefix trie (:func:`module_rows`).
+    """
     captured: list[tuple[th.Tensor, ...]] = []
 
     def capture(actor: Any, *args: th.Tensor) -> Any:
@@ -127,14 +145,17 @@ def pass_costs(model: MoDeC, repeats: int) -> list[tuple[str, float, float]]:
                 selection_rewards(model.actor, *inputs)
 
     def distinct_pairs(observation: th.Tensor, task: th.Tensor, prefixes: th.Tensor, k: th.Tensor) -> th.Tensor:
-        """The masks of the distinct (state, prefix) pairs the rewards' pass runs (its deduplication)."""
+        """The distinct (state index, prefix) pairs the rewards' pass runs (its deduplication)."""
         valid = th.arange(prefixes.shape[1]).unsqueeze(0) < k.unsqueeze(1)
         _, state_of_row = th.unique(th.cat([observation, task], dim=1), dim=0, return_inverse=True)
         rows, columns = valid.nonzero(as_tuple=True)
         pairs = th.cat([state_of_row[rows].unsqueeze(1).float(), prefixes[rows, columns]], dim=1)
-        return th.unique(pairs, dim=0)[:, 1:]
+        return th.unique(pairs, dim=0)
 
-    reward_masks = [distinct_pairs(*inputs[1:]) for inputs in captured]
+    reward_pairs = [distinct_pairs(*inputs[1:]) for inputs in captured]
+    reward_masks = [pairs[:, 1:] for pairs in reward_pairs]
+    net = model.actor.base_net
+    rows = [module_rows(pairs, net.num_layers, net.num_modules) for pairs in reward_pairs]
     reward_runs = [module_products(model, masks, backward=False) for masks in reward_masks]
 
     def reward_products() -> None:
@@ -142,6 +163,7 @@ def pass_costs(model: MoDeC, repeats: int) -> list[tuple[str, float, float]]:
             run()
 
     count = len(captured)
+    mean_rows = (sum(row[0] for row in rows) / count, sum(row[1] for row in rows) / count)
     return [
         (
             f"L_RG forward + backward (eq. 9), {batch['prefix'].shape[0]} picks",
@@ -153,7 +175,7 @@ def pass_costs(model: MoDeC, repeats: int) -> list[tuple[str, float, float]]:
             median_ms(rewards, repeats) / count,
             median_ms(reward_products, repeats) / count,
         ),
-    ]
+    ], mean_rows
 
 
 def step_costs(env_id: str, steps: int, repeats: int, seed: int) -> tuple[dict[str, list[float]], MoDeC]:
@@ -202,7 +224,7 @@ def main() -> None:
     th.set_num_threads(1)
     start = time.perf_counter()
     costs, joint = step_costs(args.env, args.steps, args.repeats, args.seed)
-    passes = pass_costs(joint, args.repeats)
+    passes, (rows_as_run, rows_shared) = pass_costs(joint, args.repeats)
     medians = {name: statistics.median(values) for name, values in costs.items()}
     full = medians["joint step"]
     lines = [
@@ -238,7 +260,14 @@ def main() -> None:
     ]
     for name, total, products in passes:
         lines.append(f"| {name} | {total:.2f} | {products:.2f} | {products / total:.0%} |")
-    lines.append("")
+    lines += [
+        "",
+        f"Module-rows (a module run on a row) of the rewards' pass, mean per update: {rows_as_run:.0f} as it runs, each",
+        f"distinct (state, prefix) pair through every layer; {rows_shared:.0f} ({rows_shared / rows_as_run:.0%}) if the pairs",
+        "that share their state and their mask up to layer l ran layer l once (the prefixes of one selection agree in",
+        "every layer before the layer of their later picks).",
+        "",
+    ]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text("\n".join(lines))
     print("\n".join(lines))
