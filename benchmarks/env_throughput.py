@@ -1,7 +1,7 @@
 """Raw env steps/s per task, and MoDeC training steps/s against SAC with an MLP actor of similar FLOPs.
 
 Usage: python benchmarks/env_throughput.py [--envs toy mt3 highway] [--train-steps 60] [--repeats 3] [--threads 1]
-    [--ims-train-freq 4] [--beside "what else ran"]
+    [--ims-train-freq 4] [--rg-batch-size 64 32] [--beside "what else ran"]
 Writes docs/results/throughput.md (tables, MoDeC/SAC ratios of medians, the command and the machine).
 
 Raw env speed: the base env (no wrappers), random actions, resets included, ``--env-seconds`` per task with the
@@ -12,7 +12,8 @@ same wrapped env (:func:`sb3_modec.common.wrappers.make_modec_env`), one gradien
 a width chosen so its multiply-adds match the full MoDeC actor's; both use the same critic. Timed chunks of
 ``--train-steps`` steps alternate between the models ``--repeats`` times (so machine load hits all alike); the
 tables give medians. The joint phase is timed with Algorithm 1's pi_ims update after every env step and, as an
-extra column, with ``ims_train_freq=--ims-train-freq``. The whole-schedule rate combines the per-phase medians
+extra column, with ``ims_train_freq=--ims-train-freq``, and one more per ``--rg-batch-size`` (L_RG on that many
+picks, at that ``ims_train_freq``). The whole-schedule rate combines the per-phase medians
 with the env's phase lengths in ``zoo_configs/modec.yml`` (total steps over the sum of steps / rate per phase).
 """
 
