@@ -2,7 +2,7 @@
 
 Usage: python benchmarks/env_throughput.py [--envs toy mt3 highway] [--train-steps 60] [--repeats 3] [--threads 1]
     [--ims-train-freq 4] [--rg-batch-size 64 32] [--beside "what else ran"]
-Writes docs/results/throughput.md (tables, MoDeC/SAC ratios of medians, the command and the machine).
+Writes docs/results/throughput.md, or ``--output`` (tables, MoDeC/SAC ratios of medians, the command and the machine).
 
 Raw env speed: the base env (no wrappers), random actions, resets included, ``--env-seconds`` per task with the
 task forced at every reset. Training speed: ``MoDeC("MultiInputPolicy")`` in each phase of its schedule (one model
@@ -238,7 +238,7 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         f"- Machine: {cpu_model()}, nproc {os.cpu_count()}, torch threads {th.get_num_threads()}, "
         f"Python {platform.python_version()}, torch {th.__version__}, SB3 {stable_baselines3.__version__}, "
         f"sb3-modec {sb3_modec.__version__}",
-        f"- Arguments: { {key: value for key, value in vars(args).items() if key not in ('load_start', 'beside')} }",
+        f"- Arguments: { {key: value for key, value in vars(args).items() if key not in ('load_start', 'beside', 'output')} }",
         f"- Total run time: {total_seconds / 60:.1f} min; 1-minute load average at start / end (this run adds about 1): "
         f"{args.load_start:.2f} / {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores",
         *([f"- Beside it: {args.beside}"] if args.beside else []),
@@ -324,9 +324,9 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
         runs = "; ".join(f"{model} {[round(r, 1) for r in values]}" for model, values in result["runs"].items())
         lines.append(f"- {ENVS[name][0]}: {runs}")
     lines.append("")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text("\n".join(lines))
-    print(f"wrote {RESULTS}")
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text("\n".join(lines))
+    print(f"wrote {args.output}")
 
 
 def main() -> None:
@@ -350,6 +350,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-train", action="store_true", help="only measure the raw envs")
     parser.add_argument("--beside", default="", help="what else ran on the machine meanwhile (written to the page)")
+    parser.add_argument("--output", type=Path, default=RESULTS, help="the page to write")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     args.load_start = os.getloadavg()[0]
