@@ -81,13 +81,30 @@ def raw_env_speed(env_id: str, seconds: float, seed: int, **kwargs: Any) -> list
     return rows
 
 
+def mlp_flops(input_dim: int, output_dim: int, layers: int, width: int) -> int:
+    """Multiply-adds of an MLP with ``layers`` hidden layers of ``width``."""
+    return input_dim * width + (layers - 1) * width * width + width * output_dim
+
+
 def mlp_width(input_dim: int, output_dim: int, layers: int, target_flops: int) -> int:
     """Width w of an MLP (``layers`` hidden layers of w) whose multiply-adds are closest to ``target_flops``."""
+    return min(range(8, 4097), key=lambda width: abs(mlp_flops(input_dim, output_dim, layers, width) - target_flops))
 
-    def flops(width: int) -> int:
-        return input_dim * width + (layers - 1) * width * width + width * output_dim
 
-    return min(range(8, 4097), key=lambda width: abs(flops(width) - target_flops))
+def equal_macs_actor(modec: Any) -> tuple[list[int], int, int]:
+    """
+    The hidden layers of an MLP actor of about the multiply-adds of MoDeC's full-mask actor (as many layers as it has
+    module layers), with MoDeC's and the MLP's multiply-adds.
+
+    :param modec: A MoDeC model
+    """
+    base_net = modec.actor.base_net
+    action_dim = int(np.prod(modec.action_space.shape))
+    modec_flops = base_net.flops() + 2 * base_net.output_dim * action_dim  # full mask, + the mu and log_std heads
+    input_dim = sum(int(np.prod(space.shape)) for space in modec.observation_space.spaces.values())
+    layers = base_net.num_layers
+    width = mlp_width(input_dim, 2 * action_dim, layers, modec_flops)
+    return [width] * layers, modec_flops, mlp_flops(input_dim, 2 * action_dim, layers, width)
 
 
 #: MoDeC constructor arguments that put every timed step in one phase of the schedule
@@ -163,25 +180,20 @@ def train_speed(
     }
     modec = next(iter(models.values()))
     base_net = modec.actor.base_net
-    action_dim = int(np.prod(modec.action_space.shape))
-    modec_flops = base_net.flops() + 2 * base_net.output_dim * action_dim  # full mask, + the mu and log_std heads
-    input_dim = sum(int(np.prod(space.shape)) for space in modec.observation_space.spaces.values())
-    layers = base_net.num_layers
-    width = mlp_width(input_dim, 2 * action_dim, layers, modec_flops)
+    actor_arch, modec_flops, sac_flops = equal_macs_actor(modec)
     critic_arch = list(modec.policy.critic_kwargs["net_arch"])
     models["SAC"] = SAC(
         "MultiInputPolicy",
         make_modec_env(env_id, **kwargs),
-        policy_kwargs=dict(net_arch=dict(pi=[width] * layers, qf=critic_arch)),
+        policy_kwargs=dict(net_arch=dict(pi=actor_arch, qf=critic_arch)),
         **common,
     )
     models["SAC fused Adam"] = SAC(
         "MultiInputPolicy",
         make_modec_env(env_id, **kwargs),
-        policy_kwargs=dict(net_arch=dict(pi=[width] * layers, qf=critic_arch), optimizer_kwargs=dict(fused=True)),
+        policy_kwargs=dict(net_arch=dict(pi=actor_arch, qf=critic_arch), optimizer_kwargs=dict(fused=True)),
         **common,
     )
-    sac_flops = input_dim * width + (layers - 1) * width * width + width * 2 * action_dim
     rates: dict[str, list[float]] = {name: [] for name in models}
     for model in models.values():  # fill the buffer with learning_starts random steps (not timed)
         model.learn(total_timesteps=common["learning_starts"])
@@ -211,7 +223,7 @@ def train_speed(
         "schedule_rates": schedule_rates,
         "modec_flops": modec_flops,
         "sac_flops": sac_flops,
-        "sac_arch": [width] * layers,
+        "sac_arch": actor_arch,
         "modec_arch": f"{base_net.num_layers} x {base_net.num_modules} modules of width {base_net.module_width}",
         "critic": critic_arch,
     }

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch as th
-from env_throughput import PHASES, cpu_model, mlp_width
+from env_throughput import PHASES, cpu_model, equal_macs_actor
 from stable_baselines3 import SAC
 
 import sb3_modec.modec.modec as modec_module
@@ -183,21 +183,18 @@ def step_costs(env_id: str, steps: int, repeats: int, seed: int) -> tuple[dict[s
     common = dict(COMMON, seed=seed)
     joint = MoDeC("MultiInputPolicy", make_modec_env(env_id), **PHASES["joint"], **common)
     pretrain = MoDeC("MultiInputPolicy", make_modec_env(env_id), **PHASES["pretrain"], **common)
-    base_net = joint.actor.base_net
-    action_dim = joint.action_space.shape[0]
-    input_dim = sum(space.shape[0] for space in joint.observation_space.spaces.values())
-    width = mlp_width(input_dim, 2 * action_dim, base_net.num_layers, base_net.flops() + 2 * base_net.output_dim * action_dim)
+    actor_arch, _, _ = equal_macs_actor(joint)
     sac = SAC(
         "MultiInputPolicy",
         make_modec_env(env_id),
-        policy_kwargs=dict(net_arch=dict(pi=[width] * base_net.num_layers, qf=list(joint.policy.critic_kwargs["net_arch"]))),
+        policy_kwargs=dict(net_arch=dict(pi=actor_arch, qf=list(joint.policy.critic_kwargs["net_arch"]))),
         **common,
     )
     for model in (joint, pretrain, sac):  # fill the buffers; the joint model also fills D_ims
         model.learn(total_timesteps=common["learning_starts"] + steps)
     originals = {key: getattr(*key) for stand_ins in LEFT_OUT.values() for key in stand_ins}
     costs: dict[str, list[float]] = {
-        name: [] for name in [*LEFT_OUT, "pre-training (full-mask SAC)", f"SAC, MLP {[width] * base_net.num_layers}"]
+        name: [] for name in [*LEFT_OUT, "pre-training (full-mask SAC)", f"SAC, MLP {actor_arch}"]
     }
     for _ in range(repeats):
         for name in costs:
