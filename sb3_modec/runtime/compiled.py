@@ -1,0 +1,195 @@
+"""
+The deployment runtime's compiled backend: MoDeC's deployed pass as numba-compiled functions (the ``jit`` extra:
+numba, and scipy for the BLAS calls numba makes).
+
+It loads the same folder as :class:`~sb3_modec.runtime.ModularRuntime` (``python -m sb3_modec export``) and reads only
+its ``manifest.json`` and ``weights.bin``: a step is pi_ms's scores and top-K, then the actor on that mask, each one
+compiled call (:mod:`sb3_modec.runtime.compiled_pass`) on the weights file as it lies. Why a second backend, and
+the measurements behind it (``benchmarks/latency_vs_k.py``, ``docs/results/latency_vs_k.md``):
+
+* On ONNX Runtime the batch-1 pass of a 4 x 4 x 256 actor spends about as long outside the module ``Gemm`` s as in
+  them (each of a template's 40-65 nodes costs its dispatch, and more when the machine's caches are cold), so its
+  latency at K = N / 4 stays near half of K = N's and the full pass about twice the selected matmuls alone; at width
+  1024, ONNX Runtime's ``Gemm`` on weights it may not pack (they are bound per mask, shared by every template) runs
+  about 1.6 x slower than a BLAS ``sgemv``.
+* Compiled, the module products are ``sgemv`` calls on the weights in place and nothing between them dispatches:
+  the latency follows the selected modules' products, and any mask runs at the speed of its module count, with no
+  session to build or bind (no mask is prepared, none is missed, :attr:`misses` and :attr:`late_bindings` stay 0).
+* The functions are compiled when the runtime loads (seconds the first time, then read from numba's on-disk
+  cache) and run once there, so no step of an episode pays for it.
+
+BLAS threads follow the BLAS library's own setting (``OPENBLAS_NUM_THREADS``; 1 is the deployment setting at
+batch 1, as the ONNX Runtime backend's one intra-op thread).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+
+from sb3_modec.runtime import compiled_pass as kernels
+from sb3_modec.runtime.base import StepRuntime, check_budget
+from sb3_modec.runtime.masked_actor import WEIGHTS_FILE
+from sb3_modec.runtime.runtime import layer_count, load_manifest
+
+
+class CompiledRuntime(StepRuntime):
+    """
+    Batch-1 deployed pass of an exported MoDeC policy on numba-compiled functions: pi_ms's top-K mask (or pi_ims's
+    greedy one), then only the selected modules.
+
+    Not thread-safe: the calls share their work space (one runtime per control thread).
+
+    :param folder: Folder written by ``python -m sb3_modec export``
+    """
+
+    def __init__(self, folder: Union[str, Path]) -> None:
+        manifest = load_manifest(folder)
+        super().__init__(folder, manifest, threads=1)
+        self.num_layers = int(manifest["num_layers"])
+        self.num_modules = int(manifest["num_modules"])
+        self.total_modules = self.num_layers * self.num_modules
+        weights = manifest["weights"]
+        selectors = layer_count(manifest, "sel")
+        if selectors == 0:
+            raise ValueError(f"{folder}: the weights hold no selector layers (sel0.w ...)")
+        iterative = layer_count(manifest, "ims")
+        self._flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
+        prefixes = ("sel", "ims") if iterative else ("sel",)
+        self._table = kernels.weight_table(weights, self.num_layers, self.num_modules, prefixes)
+        low, high = (self._flat[offset // 4 : offset // 4 + shape[0]] for offset, shape in (weights["low"], weights["high"]))
+        width = int(weights["mod0.w"][1][1])
+        dims = np.zeros(10, np.int64)
+        dims[[kernels.LAYERS, kernels.MODULES, kernels.WIDTH, kernels.ROUTING]] = (
+            self.num_layers,
+            self.num_modules,
+            width,
+            int(weights["rh.w"][1][1]),
+        )
+        dims[[kernels.OBSERVATION, kernels.TASKS, kernels.ACTIONS]] = (self.observation_dim, self.num_tasks, self.action_dim)
+        dims[[kernels.SELECTOR_LAYERS, kernels.ITERATIVE_LAYERS]] = (selectors, iterative)
+        dims[kernels.UNIT_BOUNDS] = int(bool(np.all(low == -1.0) and np.all(high == 1.0)))
+        self._dims = dims
+        self._scratch = np.zeros(kernels.scratch_size(dims), np.float32)
+        self._selector_work = np.zeros(2 * kernels.selector_widest(self._table, dims), np.float32)
+        selector_inputs = self.observation_dim + self.num_tasks + 1
+        self._ms_inputs = np.zeros((1, selector_inputs), np.float32)
+        self._ims_inputs = np.zeros((1, selector_inputs + self.total_modules), np.float32)
+        self._mask = np.zeros(self.total_modules, dtype=bool)
+        self._has_iterative = iterative > 0
+        # compile (or load from numba's cache) and run every function once: no step of an episode pays for it
+        self.act(self._observation_buffer, self._task_buffer, self.total_modules)
+        if self._has_iterative:
+            self.act_iterative(self._observation_buffer, self._task_buffer, 1)
+
+    def check_mask(self, mask: np.ndarray) -> np.ndarray:
+        """A mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module."""
+        mask = np.asarray(mask)
+        if mask.shape != (self.total_modules,):
+            raise ValueError(f"a module mask must have shape ({self.total_modules},), got {mask.shape}")
+        if mask.dtype != bool:
+            if not np.all((mask == 0) | (mask == 1)):
+                raise ValueError("module mask entries must be 0 or 1")
+            mask = mask.astype(bool)
+        if not mask.any():
+            raise ValueError("the module mask selects no module: K must be at least 1")
+        return mask
+
+    def _run_actor(self, mask: np.ndarray) -> np.ndarray:
+        """The actor on the inputs in the buffers and a checked (N,) bool mask."""
+        kernels.actor_pass(
+            self._flat,
+            self._table,
+            self._dims,
+            self._observation_buffer,
+            self._task_buffer,
+            mask,
+            self._scratch,
+            self._action_buffer,
+        )
+        return self._action_buffer[0].copy()
+
+    def run_actor(self, observation: np.ndarray, task: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """
+        The actor on one mask (any mask: none has to be prepared).
+
+        :return: the deterministic action in the env's bounds, shape (action_dim,)
+        """
+        mask = self.check_mask(mask)
+        self._write_inputs(observation, task)
+        return self._run_actor(mask)
+
+    def full_action(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
+        """The full net's deployed pass (every module, no selector)."""
+        self._write_inputs(observation, task)
+        return self._run_actor(np.ones(self.total_modules, dtype=bool))
+
+    def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        pi_ms's mask: the K best-scoring modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: (N,) bool mask with exactly K ones
+        """
+        self._write_inputs(observation, task)
+        return self._select(check_budget(k, self.total_modules)).copy()
+
+    def _select(self, k: int) -> np.ndarray:
+        kernels.select_top_k(
+            self._flat,
+            self._table,
+            self._dims,
+            self._observation_buffer,
+            self._task_buffer,
+            k,
+            self._ms_inputs,
+            self._selector_work,
+            self._mask,
+        )
+        return self._mask
+
+    def select_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """pi_ims's greedy mask (MoDeC-I), as ``IterativeModuleSelector.select(deterministic=True)``: (N,) bool."""
+        self._write_inputs(observation, task)
+        return self._select_iterative(check_budget(k, self.total_modules)).copy()
+
+    def _select_iterative(self, k: int) -> np.ndarray:
+        if not self._has_iterative:
+            raise ValueError(f"{self.folder} holds no pi_ims weights (ims0.w ...): export the model again")
+        kernels.select_iterative(
+            self._flat,
+            self._table,
+            self._dims,
+            self._observation_buffer,
+            self._task_buffer,
+            k,
+            self._ims_inputs,
+            self._selector_work,
+            self._mask,
+        )
+        return self._mask
+
+    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        The deployed pass: pi_ms's top-K mask, then the actor with only those modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N (e.g. from the device adapter pi_da)
+        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
+            returns with the ``"ms"`` selector
+        """
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select(check_budget(k, self.total_modules)))
+
+    def act_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """MoDeC-I's deployed pass: pi_ims's K sequential picks, then the actor with only those modules."""
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select_iterative(check_budget(k, self.total_modules)))
+
+    def __repr__(self) -> str:
+        return f"CompiledRuntime({str(self.folder)!r}, {self.num_layers} x {self.num_modules} modules)"

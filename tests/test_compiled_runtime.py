@@ -1,0 +1,118 @@
+"""The compiled backend of the deployment runtime: the same actions as predict and as the ONNX Runtime backend, any mask
+without a session, latency that follows K."""
+
+import time
+
+import numpy as np
+import pytest
+import torch as th
+
+pytest.importorskip("numba", reason="needs the [jit] extra: pip install -e .[jit]")
+pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
+
+from test_runtime import env_observations, tiny_model
+
+from sb3_modec.runtime import ModularRuntime
+from sb3_modec.runtime.compiled import CompiledRuntime
+from sb3_modec.runtime.export import check_runtime, export_runtime
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_model()
+
+
+@pytest.fixture(scope="module")
+def exported(model, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("compiled") / "export"
+    export_runtime(model.policy, folder, num_states=4, max_masks=8, check=0)
+    return folder
+
+
+@pytest.mark.parametrize("selector", ["ms", "ims"])
+def test_compiled_runtime_matches_predict(model, exported, selector):
+    """pi_ms's (MoDeC) and pi_ims's (MoDeC-I) deployed pass against the policy's predict, over states and every K."""
+    runtime = CompiledRuntime(exported)
+    assert check_runtime(model.policy, runtime, 48, seed=3, selector=selector) < 1e-5
+    assert runtime.misses == 0 and runtime.late_bindings == 0
+
+
+@pytest.mark.filterwarnings("ignore:.*no session of its count pattern")  # the ONNX backend's masks not exported
+def test_every_mask_matches_the_eager_actor_and_the_onnx_backend(model, exported):
+    """Random masks of every K (bypassed, partial and full layers), none prepared: the eager sparse pass's action, and
+    the ONNX Runtime backend's mask for mask and selection for selection."""
+    compiled, onnx_backend = CompiledRuntime(exported), ModularRuntime(exported)
+    rng = np.random.default_rng(0)
+    actor = model.policy.actor
+    for k in range(1, 17):
+        obs = env_observations(1, seed=k)[0]
+        observation, task = obs["observation"], obs["task"]
+        for _ in range(4):
+            mask = np.isin(np.arange(16), rng.choice(16, k, replace=False))
+            with th.no_grad():
+                tensors = {key: th.as_tensor(value).unsqueeze(0) for key, value in obs.items()}
+                expected = actor(tensors, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
+            np.testing.assert_allclose(compiled.run_actor(observation, task, mask), expected, atol=1e-5)
+        np.testing.assert_array_equal(compiled.select(observation, task, k), onnx_backend.select(observation, task, k))
+        np.testing.assert_array_equal(
+            compiled.select_iterative(observation, task, k), onnx_backend.select_iterative(observation, task, k)
+        )
+        np.testing.assert_allclose(compiled.act(observation, task, k), onnx_backend.act(observation, task, k), atol=1e-5)
+    np.testing.assert_allclose(compiled.full_action(observation, task), onnx_backend.full_action(observation, task), atol=1e-5)
+
+
+def test_peaked_routing_stays_finite(tmp_path):
+    """Routing probabilities below float32's range (a logit gap of 200 toward source 0 of every target): a mask of the
+    unlikely sources renormalises over their logits, as torch does."""
+    model = tiny_model()
+    net = model.policy.actor.base_net
+    with th.no_grad():
+        for head in net.routing_heads:
+            head.bias.copy_(200.0 * (th.arange(head.bias.numel()) % net.num_modules == 0).float())
+    export_runtime(model.policy, tmp_path / "export", num_states=2, max_masks=1, check=0)
+    obs = env_observations(1)[0]
+    mask = np.isin(np.arange(16), [1, 6, 11, 14])
+    tensors = {key: th.as_tensor(value).unsqueeze(0) for key, value in obs.items()}
+    with th.no_grad():
+        expected = model.policy.actor(tensors, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
+    assert np.isfinite(expected).all()
+    action = CompiledRuntime(tmp_path / "export").run_actor(obs["observation"], obs["task"], mask)
+    np.testing.assert_allclose(action, expected, atol=1e-5)
+
+
+def test_bad_inputs(exported):
+    runtime = CompiledRuntime(exported)
+    obs = env_observations(1)[0]
+    observation, task = obs["observation"], obs["task"]
+    for k in (0, 17):
+        with pytest.raises(ValueError, match=r"module budget K must be in 1\.\.16"):
+            runtime.act(observation, task, k)
+    with pytest.raises(ValueError, match="selects no module"):
+        runtime.run_actor(observation, task, np.zeros(16))
+    with pytest.raises(ValueError, match="0 or 1"):
+        runtime.run_actor(observation, task, np.full(16, 0.5))
+    with pytest.raises(ValueError, match="shape"):
+        runtime.run_actor(observation, task, np.ones(8))
+    with pytest.raises(ValueError, match="expected one observation"):
+        runtime.act(observation[:-1], task, 4)
+
+
+def test_compiled_latency_follows_k(tmp_path):
+    """Width 256: the K = N / 4 pass takes well under half the K = N one (ratio of medians in one run, K interleaved;
+    the multiply-adds ratio is about 0.26), and K = N / 2 lies between them."""
+    model = tiny_model(module_width=256)
+    export_runtime(model.policy, tmp_path / "wide", num_states=1, max_masks=1, check=0)
+    runtime = CompiledRuntime(tmp_path / "wide")
+    rng = np.random.default_rng(0)
+    masks = {k: [np.isin(np.arange(16), rng.choice(16, k, replace=False)) for _ in range(4)] for k in (4, 8, 16)}
+    obs = env_observations(1)[0]
+    timings: dict[int, list[float]] = {k: [] for k in masks}
+    for _ in range(60):
+        for k in masks:
+            for mask in masks[k]:
+                start = time.perf_counter()
+                runtime.run_actor(obs["observation"], obs["task"], mask)
+                timings[k].append(time.perf_counter() - start)
+    medians = {k: np.median(values) for k, values in timings.items()}
+    assert medians[4] < 0.5 * medians[16]
+    assert medians[4] < medians[8] < medians[16]
