@@ -386,7 +386,8 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
     calibrate_parser.add_argument(
         "--device",
         required=True,
-        help="host:onnx (deployment runtime), host, host:cuda, orin, xavier_nx, nano, a .yml profile",
+        help="host:onnx (deployment runtime), host:jit (its compiled backend), host, host:cuda, orin, xavier_nx, nano, "
+        "a .yml profile",
     )
     calibrate_parser.add_argument("--output", required=True, help="device adapter JSON to write")
     calibrate_parser.add_argument("--samples", help="also write the raw (K, latency) samples (a profiled-device file)")

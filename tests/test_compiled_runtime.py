@@ -116,3 +116,37 @@ def test_compiled_latency_follows_k(tmp_path):
     medians = {k: np.median(values) for k, values in timings.items()}
     assert medians[4] < 0.5 * medians[16]
     assert medians[4] < medians[8] < medians[16]
+
+
+def test_host_jit_device_times_the_compiled_pass(model):
+    """host:jit gives MoDeC's methods the compiled backend's pass (the full net's too), with the eager pass's actions,
+    and refuses a baseline rather than time it on another kind of runtime."""
+    from sb3_modec import make_modec_env
+    from sb3_modec.baselines.dsnet import DSNet
+    from sb3_modec.devices import load_device
+    from sb3_modec.evaluation.methods import Method, PolicyPass, calibrate_method, make_pass, using_method
+    from sb3_modec.evaluation.runtime_pass import RuntimePass, policy_runtime
+
+    device = load_device("host:jit")
+    assert device.name == "host-jit" and "numba" in device.description
+    for selector in ("ms", "full", "ims", "random"):
+        with using_method(Method(selector, model.policy, selector)):
+            for obs in env_observations(4):
+                tensors, _ = model.policy.obs_to_tensor(obs)
+                step = make_pass(model.policy, tensors, device)
+                assert isinstance(step, RuntimePass) and isinstance(step.runtime, CompiledRuntime)
+                assert device.latency_ms(step.cost, step) > 0
+                if selector == "random":
+                    assert step.k == int(obs["budget"][0])
+                    continue
+                eager = PolicyPass(model.policy, tensors)
+                eager()
+                np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
+    assert policy_runtime(model.policy, backend="compiled") is not policy_runtime(model.policy)  # one per backend
+    calibration = calibrate_method(
+        Method("MoDeC", model.policy, "ms"), device, make_modec_env("sb3_modec/ToyReach-v0"), samples_per_k=1, min_seconds=0
+    )
+    assert calibration.device == "host-jit" and [k for k, _ in calibration.samples] == list(range(1, 17))
+    baseline = DSNet("MultiInputPolicy", make_modec_env("sb3_modec/ToyReach-v0"), seed=0)
+    with pytest.raises(ValueError, match="runs MoDeC's methods only"):
+        policy_runtime(baseline.policy, backend="compiled")

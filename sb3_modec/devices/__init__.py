@@ -2,7 +2,8 @@
 Devices: how long one inference step of a MoDeC policy takes on a given machine.
 
 - :class:`HostDevice` times the real (eager torch) pass on this machine; :class:`RuntimeHostDevice` (``host:onnx``)
-  times the deployment runtime's pass (:mod:`sb3_modec.runtime`, ONNX Runtime) on it;
+  times the deployment runtime's pass (:mod:`sb3_modec.runtime`, ONNX Runtime) on it, or its compiled backend
+  (``host:jit``, numba);
 - :class:`SimulatedDevice` models the latency from the pass's analytical cost and a :class:`DeviceProfile`
   (packaged profiles: Jetson AGX Orin, Xavier NX, Nano; always labelled simulated);
 - :class:`ProfiledDevice` replays (K, latency) samples measured elsewhere.
@@ -40,6 +41,7 @@ def load_device(spec: str, seed: int = 0) -> Device:
 
     - ``"host"`` (or ``"host:cuda"``, ``"host:cuda:1"``): time the real eager pass on this machine;
     - ``"host:onnx"`` (or ``"host:onnx:2"`` for 2 intra-op threads): time the deployment runtime's pass on this machine;
+    - ``"host:jit"``: time the deployment runtime's compiled backend (numba) on this machine, MoDeC's methods only;
     - the name of a packaged profile (see :func:`available_profiles`, e.g. ``"orin"``): simulated device;
     - a path to a YAML profile (``"path/to/my_board.yml"``): simulated device from a user's profile;
     - ``"profiled:path/to/samples.json"``: replay samples saved by
@@ -56,6 +58,8 @@ def load_device(spec: str, seed: int = 0) -> Device:
         if not threads.isdigit() or int(threads) < 1:
             raise ValueError(f"device {spec!r}: the thread count after 'host:onnx:' must be a positive integer")
         return RuntimeHostDevice(threads=int(threads))
+    if spec == "host:jit":
+        return RuntimeHostDevice(backend="compiled")
     if spec.startswith("host:"):
         return HostDevice(torch_device=spec[len("host:") :])
     if spec.startswith(PROFILED_PREFIX):
@@ -71,7 +75,7 @@ def load_device(spec: str, seed: int = 0) -> Device:
             raise ValueError(f"device profile file not found: {spec}")
         return SimulatedDevice(DeviceProfile.from_yaml(spec), seed=seed)
     raise ValueError(
-        f"unknown device {spec!r}: expected 'host', 'host:onnx', 'host:cuda', one of the packaged profiles "
+        f"unknown device {spec!r}: expected 'host', 'host:onnx', 'host:jit', 'host:cuda', one of the packaged profiles "
         f"{available_profiles()}, a path to a .yml profile, or '{PROFILED_PREFIX}<samples.json>'"
     )
 

@@ -1,7 +1,9 @@
-"""The host devices: time the real pass on this machine, eager torch (``host``) or the deployment runtime (``host:onnx``)."""
+"""The host devices: time the real pass on this machine, eager torch (``host``) or the deployment runtime (``host:onnx``,
+``host:jit``)."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import platform
 import statistics
 import time
@@ -71,39 +73,54 @@ class HostDevice(Device):
         return statistics.median(timings)
 
 
+#: The deployment runtime's backends a :class:`RuntimeHostDevice` can time: ONNX Runtime (every method), or the
+#: compiled backend (numba; MoDeC's methods only, :class:`sb3_modec.runtime.compiled.CompiledRuntime`)
+RUNTIME_BACKENDS = ("onnx", "compiled")
+
+
 class RuntimeHostDevice(HostDevice):
     """
-    The host CPU timing the *deployment runtime* (:mod:`sb3_modec.runtime`, ONNX Runtime) instead of the eager pass.
+    The host CPU timing the *deployment runtime* (:mod:`sb3_modec.runtime`) instead of the eager pass.
 
     The device only measures (wall clock, as :class:`HostDevice`); it tells the evaluation which pass to give it:
     passes built for a device whose :attr:`runs_runtime` is true (``sb3_modec.evaluation.methods.make_pass`` for
-    MoDeC, ``sb3_modec.evaluation.baseline_methods.make_baseline_pass`` for the baselines) run the exported graphs on
-    ONNX Runtime with :attr:`threads` intra-op threads, the full net's column included.
+    MoDeC, ``sb3_modec.evaluation.baseline_methods.make_baseline_pass`` for the baselines) run the exported policy on
+    the :attr:`backend` runtime, the full net's column included: ONNX Runtime with :attr:`threads` intra-op threads
+    (``host:onnx``), or the compiled backend (``host:jit``, MoDeC's methods only: the baselines have no compiled
+    runtime, and the evaluation raises a ``ValueError`` rather than time them on another kind of runtime).
 
     :param threads: ONNX Runtime intra-op threads of the runtime the evaluation builds for this device
     :param repeats: run the pass this many times per :meth:`latency_ms` call and return the median
+    :param backend: One of :data:`RUNTIME_BACKENDS`
     """
 
     runs_runtime = True
 
-    def __init__(self, threads: int = 1, repeats: int = 1) -> None:
+    def __init__(self, threads: int = 1, repeats: int = 1, backend: str = "onnx") -> None:
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
+        if backend not in RUNTIME_BACKENDS:
+            raise ValueError(f"backend must be one of {RUNTIME_BACKENDS}, got {backend!r}")
         super().__init__("cpu", repeats)
         self.threads = threads
-        self.name = "host-onnx"
+        self.backend = backend
+        self.name = "host-onnx" if backend == "onnx" else "host-jit"
 
     @property
     def description(self) -> str:
-        try:
-            import onnxruntime
-
-            version = onnxruntime.__version__
-        except ImportError:  # the evaluation raises a clear error when it builds a pass
-            version = "(not installed)"
         cpu = platform.processor() or platform.machine()
         median = f", median of {self.repeats} runs" if self.repeats > 1 else ""
+        if self.backend == "compiled":
+            return f"host CPU {cpu}, deployment runtime's compiled backend (numba {_version('numba')}), measured{median}"
         return (
-            f"host CPU {cpu}, deployment runtime on ONNX Runtime {version} (CPUExecutionProvider, "
+            f"host CPU {cpu}, deployment runtime on ONNX Runtime {_version('onnxruntime')} (CPUExecutionProvider, "
             f"{self.threads} intra-op thread(s)), measured{median}"
         )
+
+
+def _version(package: str) -> str:
+    """An installed package's version, or ``(not installed)`` (the evaluation raises a clear error when it needs it)."""
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return "(not installed)"

@@ -87,9 +87,9 @@ def make_baseline_pass(
     :param on_infeasible: The adapter's ``predict_k`` setting
     """
     if runs_runtime(device):
-        from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass, policy_runtime  # its module imports this one
+        from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass, policy_runtime, runtime_settings  # imports this
 
-        runtime = policy_runtime(policy, getattr(device, "threads", 1))  # type: ignore[arg-type]
+        runtime = policy_runtime(policy, **runtime_settings(device))  # type: ignore[arg-type]
         return BaselineRuntimePass(policy, observation, runtime, adapter, on_infeasible)
     return BaselinePass(policy, observation, adapter, on_infeasible)
 
@@ -309,10 +309,13 @@ def calibrate_conditions(
             states = method.states(env, num_states, seed)
             factories = [method.pass_factory(state, device) for state in states]
             if runs_runtime(device):  # every session the passes need, built before any is timed
-                from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, prepare_baseline_runtime
+                from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, prepare_baseline_runtime, runtime_settings
 
                 export_states = method.states(env, EXPORT_STATES, seed + 1)  # as MoDeC's export: the policy's rollouts
-                prepare_baseline_runtime(method.policy, getattr(device, "threads", 1), states, export_states)
+                settings = runtime_settings(device)
+                prepare_baseline_runtime(
+                    method.policy, settings["threads"], states, export_states, backend=settings["backend"]
+                )
             samples = collect_latency_samples(device, factories, [n], samples_per_k * n, label_by_budget=True)
         targets = latency_targets(samples, quantile, safety_margin=safety_margin)
         calibrations.append(

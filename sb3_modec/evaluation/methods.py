@@ -198,9 +198,9 @@ def make_pass(policy: MoDeCPolicy, obs: dict[str, th.Tensor], device: Optional[D
     :param device: The device that will time the pass (``None``: eager)
     """
     if device is not None and getattr(device, "runs_runtime", False):
-        from sb3_modec.evaluation.runtime_pass import RuntimePass, policy_runtime  # its module imports this one
+        from sb3_modec.evaluation.runtime_pass import RuntimePass, policy_runtime, runtime_settings  # imports this module
 
-        return RuntimePass(policy, obs, policy_runtime(policy, getattr(device, "threads", 1)))
+        return RuntimePass(policy, obs, policy_runtime(policy, **runtime_settings(device)))
     return PolicyPass(policy, obs)
 
 
@@ -272,12 +272,13 @@ def calibrate_method(
     if min_seconds is None:
         min_seconds = 0.0 if device.simulated else DEFAULT_MEASURED_SECONDS
     if getattr(device, "runs_runtime", False):  # export on the states the policy visits
-        from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime
+        from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime, runtime_settings
 
         with method.using():
             export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
         prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
-        prepare_runtime(method.policy, getattr(device, "threads", 1), export_states)
+        settings = runtime_settings(device)
+        prepare_runtime(method.policy, settings["threads"], export_states, backend=settings["backend"])
     samples, num_states = episode_latency_samples(method, device, env, samples_per_k, seed, min_seconds, quantile=quantile)
     adapter, targets = fit_percentile_adapter(
         samples, method.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label

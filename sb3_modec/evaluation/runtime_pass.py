@@ -1,4 +1,4 @@
-"""The evaluation's pass on the deployment runtime: what a device with ``runs_runtime`` (``host:onnx``) times.
+"""The evaluation's pass on the deployment runtime: what a device with ``runs_runtime`` (``host:onnx``, ``host:jit``) times.
 
 Every method is timed the same way there: its configuration choice and the chosen configuration's graph on ONNX
 Runtime inside the timed call, the conversion of the action outside it (:class:`RuntimePass` for MoDeC,
@@ -31,8 +31,8 @@ EXPORT_STATES = 256
 EXPORT_MASKS = 1024
 #: Random masks per K the random-modules method draws from on the runtime (their sessions are built once)
 RANDOM_POOL = 8
-#: (id(policy), threads) -> runtime; an entry is dropped when its policy is garbage collected
-_RUNTIMES: dict[tuple[int, int], object] = {}
+#: (id(policy), threads, backend) -> runtime; an entry is dropped when its policy is garbage collected
+_RUNTIMES: dict[tuple[int, int, str], object] = {}
 #: id(runtime) -> K -> random masks (see random_pool), and the draws among them
 _RANDOM_POOLS: dict[int, dict[int, list[np.ndarray]]] = {}
 _RANDOM_DRAWS = np.random.default_rng(0)
@@ -52,8 +52,36 @@ def random_pool(runtime, k: int) -> list[np.ndarray]:
     return pools[k]
 
 
+def runtime_settings(device: object) -> dict[str, object]:
+    """The ``threads`` and ``backend`` of the runtime a device that ``runs_runtime`` times (:func:`policy_runtime`)."""
+    return {"threads": getattr(device, "threads", 1), "backend": getattr(device, "backend", "onnx")}
+
+
+def check_backend(policy: Union[MoDeCPolicy, BaselinePolicy], backend: str) -> None:
+    """A ``ValueError`` for a backend the policy has no runtime on: the compiled one runs MoDeC's methods only."""
+    if backend not in ("onnx", "compiled"):
+        raise ValueError(f"backend must be 'onnx' or 'compiled', got {backend!r}")
+    if backend == "compiled" and not isinstance(policy, MoDeCPolicy):
+        raise ValueError(
+            f"the compiled backend (host:jit) runs MoDeC's methods only; {type(policy).__name__} has ONNX Runtime "
+            "runtimes only: time it on host:onnx"
+        )
+
+
+def compiled_runtime(folder: str):  # -> sb3_modec.runtime.compiled.CompiledRuntime
+    """MoDeC's compiled backend on an exported folder, with a ``ValueError`` naming the jit extra where it is missing."""
+    try:
+        from sb3_modec.runtime.compiled import CompiledRuntime
+    except ImportError as error:
+        raise ValueError(f"the host:jit device needs the jit extra (pip install 'sb3-modec[jit]'): {error}") from error
+    return CompiledRuntime(folder)
+
+
 def policy_runtime(
-    policy: Union[MoDeCPolicy, BaselinePolicy], threads: int = 1, states: Optional[Sequence[dict[str, np.ndarray]]] = None
+    policy: Union[MoDeCPolicy, BaselinePolicy],
+    threads: int = 1,
+    states: Optional[Sequence[dict[str, np.ndarray]]] = None,
+    backend: str = "onnx",
 ):  # -> sb3_modec.runtime.StepRuntime
     """
     The deployment runtime of a policy, MoDeC's or a baseline's (exported on first use, then cached while the policy
@@ -64,9 +92,12 @@ def policy_runtime(
     :param states: Env observations on which the export collects the masks pi_ms (or D2NN's control nodes) pick, as
         a deployment exports with ``export --env`` (the calibration passes the policy's own rollouts); ``None``:
         sampled states. Only the first call of a policy exports: later ones reuse its runtime
+    :param backend: ``"onnx"`` (ONNX Runtime, every method) or ``"compiled"`` (MoDeC's compiled backend, see
+        :class:`~sb3_modec.devices.RuntimeHostDevice`)
     """
-    key = (id(policy), threads)
+    key = (id(policy), threads, backend)
     if key not in _RUNTIMES:
+        check_backend(policy, backend)
         try:
             from sb3_modec.runtime import load_runtime
             from sb3_modec.runtime.baseline_export import export_baseline
@@ -86,7 +117,7 @@ def policy_runtime(
         report = export(policy, folder.name, states=arrays, num_states=EXPORT_STATES, max_masks=EXPORT_MASKS, check=16)  # type: ignore[operator]
         if not report.max_error < 1e-4:
             raise ValueError(f"the exported runtime differs from predict by {report.max_error:.2e}")
-        runtime = load_runtime(folder.name, threads=threads)
+        runtime = compiled_runtime(folder.name) if backend == "compiled" else load_runtime(folder.name, threads=threads)
         runtime._folder_handle = folder  # type: ignore[attr-defined]  (removed with the runtime)
         _RUNTIMES[key] = runtime
         weakref.finalize(policy, _RUNTIMES.pop, key, None)
@@ -171,6 +202,7 @@ def prepare_baseline_runtime(
     threads: int,
     states: Sequence[dict[str, np.ndarray]],
     export_states: Optional[Sequence[dict[str, np.ndarray]]] = None,
+    backend: str = "onnx",
 ):
     """
     A baseline's runtime with every session its passes on ``states`` need, built before any pass is timed (as a
@@ -180,7 +212,7 @@ def prepare_baseline_runtime(
 
     :return: the runtime (:func:`policy_runtime`)
     """
-    runtime = policy_runtime(policy, threads, states=states if export_states is None else export_states)
+    runtime = policy_runtime(policy, threads, states=states if export_states is None else export_states, backend=backend)
     if not isinstance(policy, BudgetedPolicy):  # a session per configuration
         for state in states:
             runtime.prepare_state(state["observation"], state["task"])

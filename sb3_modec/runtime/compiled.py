@@ -24,6 +24,7 @@ batch 1, as the ONNX Runtime backend's one intra-op thread).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Union
 
@@ -96,6 +97,18 @@ class CompiledRuntime(StepRuntime):
         if not mask.any():
             raise ValueError("the module mask selects no module: K must be at least 1")
         return mask
+
+    def prepare(self, masks: Iterable[np.ndarray], skip_missing: bool = False) -> int:
+        """
+        Check masks as the ONNX backend's ``prepare`` does; there is nothing to build (any mask runs at once).
+
+        :param masks: (N,) 0/1 masks
+        :param skip_missing: Accepted for the ONNX backend's signature (no mask lacks anything here)
+        :return: 0, the number of masks bound (the evaluation and calibration call it on either backend)
+        """
+        for mask in masks:
+            self.check_mask(mask)
+        return 0
 
     def _run_actor(self, mask: np.ndarray) -> np.ndarray:
         """The actor on the inputs in the buffers and a checked (N,) bool mask."""
