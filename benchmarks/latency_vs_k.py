@@ -12,10 +12,13 @@ calls took 1.5-3x as long as in a loop of their own.) Each K's masks are distinc
 once per round: K = N has a single mask, and running it once per mask slot (``--masks-per-k`` times a round, as the
 first versions of this script did) kept its session warmer than any other K's, which made K = N look cheaper than
 K = N - 1 (width 64: 65 against 111 us per call in a run of that version; in a loop of their own the two sessions
-took the same time). The columns run in an order drawn afresh each round (with the full net's deployed pass and the
-selectors as blocks of their own): in a fixed order, the first column to touch a round's bindings ran them cold after
-the previous round's eager column and the next one ran the same bindings warm, and the other way round with the two
-columns swapped (``docs/results/latency_vs_k_rerun_fast_vm.md``). Each cell is the median over rounds x that K's masks.
+took the same time). The columns run in an order drawn afresh each round (with the selectors as a block of their own):
+in a fixed order, the first column to touch a round's bindings ran them cold after the previous round's eager column
+and the next one ran the same bindings warm, and the other way round with the two columns swapped
+(``docs/results/latency_vs_k_rerun_fast_vm.md``). Each cell is the median over rounds x that K's masks. The deployed
+passes and the full nets' passes run once per K in their column's turn (N calls in a row, as every other column runs
+its calls): timed as one call per round instead, the full net's pass ran cold after the other columns, and the
+speed-up of the deployed pass over it read 1.5-3x too high (compiled backend, width 256: 6.1x).
 """
 
 from __future__ import annotations
@@ -39,14 +42,17 @@ from collections.abc import Callable  # noqa: E402
 from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 import onnxruntime  # noqa: E402
+import scipy  # noqa: E402
 import torch as th  # noqa: E402
 from onnx import TensorProto, helper  # noqa: E402
 
 from sb3_modec import MoDeC  # noqa: E402
 from sb3_modec.common.wrappers import make_modec_env  # noqa: E402
 from sb3_modec.runtime import ModularRuntime  # noqa: E402
+from sb3_modec.runtime.compiled import CompiledRuntime  # noqa: E402
 from sb3_modec.runtime.export import export_runtime  # noqa: E402
 from sb3_modec.runtime.graphs import IR_VERSION, OPSET_VERSION  # noqa: E402
 from sb3_modec.runtime.sessions import ort_value, session_options  # noqa: E402
@@ -62,6 +68,8 @@ TARGETS = {
     "speedup 2x": "deployed N/4 >= 2x full",
 }
 ENV_ID = "sb3_modec/ToyReach-v0"
+#: Columns that run once per K in a round (the same call whatever the mask): the deployed passes and the full nets
+ONCE_PER_K = ("deployed", "full", "compiled deployed", "compiled full")
 
 
 def machine_load() -> str:
@@ -183,6 +191,7 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
         export_runtime(policy, folder, num_states=1, max_masks=1, check=0)
         runtime = ModularRuntime(folder, masks=[])
         onnx_selector = ModularRuntime(folder, masks=[], selector="onnx")
+        compiled = CompiledRuntime(folder)
         selector_timings: dict[str, list[float]] = {"numpy": [], "onnx": []}
         selected = {k: runtime.select(observation, task, k) for k in range(1, n + 1)}  # pi_ms's masks on this state
         runtime.prepare([mask for k in masks for mask in masks[k]] + list(selected.values()) + [np.ones(n, bool)])
@@ -200,9 +209,9 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
             for k in masks
         }
         runtime.run_actor(observation, task, masks[1][0])  # fills the bound input buffers the sessions read
-        columns = ("runtime", "session", "eager", "gemms", "floor", "deployed")
+        columns = ("runtime", "session", "eager", "gemms", "floor", "deployed", "full", "compiled", "compiled deployed")
+        columns += ("compiled full",)
         timings = {column: {k: [] for k in masks} for column in columns}
-        full_timings: list[float] = []
         torch_masks = {k: [th.as_tensor(mask, dtype=th.float32) for mask in masks[k]] for k in masks}
         floor_weights = {k: [[modules[i] for i in np.flatnonzero(mask)] for mask in masks[k]] for k in masks}
         with th.inference_mode():
@@ -213,25 +222,23 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                 "eager": lambda k, index: actor(obs, deterministic=True, mask=torch_masks[k][index]),
                 "floor": lambda k, index: floor_call(x, floor_weights[k][index]),
                 "deployed": lambda k, index: runtime.act(observation, task, k),  # pi_ms + the actor on its mask
+                "full": lambda k, index: runtime.full_action(observation, task),  # every module, no selector
+                "compiled": lambda k, index: compiled.run_actor(observation, task, masks[k][index]),
+                "compiled deployed": lambda k, index: compiled.act(observation, task, k),
+                "compiled full": lambda k, index: compiled.full_action(observation, task),
             }
 
             def run_column(column: str, order: list[tuple[int, int]], keep: bool) -> None:
                 """One column's calls in a row, in the round's order of the (K, mask) pairs (deployed: once per K)."""
                 call = calls[column]
                 for k, index in order:
-                    if column == "deployed" and index > 0:
+                    if column in ONCE_PER_K and index > 0:
                         continue
                     start = time.perf_counter()
                     call(k, index)
                     elapsed = time.perf_counter() - start
                     if keep:
                         timings[column][k].append(elapsed)
-
-            def run_full(order: list[tuple[int, int]], keep: bool) -> None:
-                start = time.perf_counter()
-                runtime.full_action(observation, task)
-                if keep:
-                    full_timings.append(time.perf_counter() - start)
 
             def run_selectors(order: list[tuple[int, int]], keep: bool) -> None:
                 for name, chooser in (("numpy", runtime), ("onnx", onnx_selector)):
@@ -240,7 +247,7 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
                     if keep:
                         selector_timings[name].append(time.perf_counter() - start)
 
-            blocks = [*(partial(run_column, column) for column in calls), run_full, run_selectors]
+            blocks = [*(partial(run_column, column) for column in calls), run_selectors]
             pairs = [(k, index) for k in masks for index in range(len(masks[k]))]
             for round_index in range(rounds + 5):  # 5 warm-up rounds, not kept
                 order = [pairs[i] for i in rng.permutation(len(pairs))]
@@ -254,7 +261,10 @@ def measure(width: int, rounds: int, masks_per_k: int, seed: int) -> dict:
     }
     flops = {k: float(np.mean([net.flops(th.as_tensor(mask, dtype=th.float32)) for mask in masks[k]])) for k in masks}
     selectors = {name: float(np.median(values)) * 1e6 for name, values in selector_timings.items()}
-    full_deployed = float(np.median(full_timings)) * 1e6
+    full_deployed = {  # the full net's deployed pass, over all its calls (one per K slot of a round)
+        name: float(np.median([t for values in timings[column].values() for t in values])) * 1e6
+        for name, column in (("runtime", "full"), ("compiled", "compiled full"))
+    }
     return dict(medians=medians, flops=flops, full_deployed=full_deployed, n=n, selectors=selectors, unprepared=unprepared)
 
 
@@ -265,59 +275,84 @@ def monotone(values: dict[int, float], tolerance: float = 1.05) -> tuple[bool, l
     return not bad, bad
 
 
-def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
+def backend_checks(latency: dict[int, float], deployed: dict[int, float], full: float, result: dict) -> dict[str, bool]:
+    """The targets for one backend's actor column, its deployed pass at K = N/4 and its full net's deployed pass."""
+    flops, n, floor = result["flops"], result["n"], result["medians"]["floor"]
+    quarter = n // 4
+    return {
+        "ratio": latency[quarter] / latency[n] <= 1.3 * flops[quarter] / flops[n],
+        "runtime monotone": monotone(latency)[0],
+        "floor": latency[n] <= 1.5 * floor[n],
+        "eager monotone": monotone(result["medians"]["eager"])[0],
+        "speedup": full / deployed[quarter] > 1.0,
+        "speedup 2x": full / deployed[quarter] >= 2.0,
+    }
+
+
+def verdict(ok: bool) -> str:
+    return "**met**" if ok else "**missed**"
+
+
+def backend_lines(name: str, latency: dict[int, float], deployed: dict[int, float], full: float, result: dict) -> list[str]:
+    """The targets' lines for one backend (``name``: the column)."""
+    flops, n, floor = result["flops"], result["n"], result["medians"]["floor"]
+    quarter = n // 4
+    checks = backend_checks(latency, deployed, full, result)
+    flops_ratio = flops[quarter] / flops[n]
+    _, bad = monotone(latency)
+    return [
+        f"- {name}: latency(K = N/4) / latency(K = N) = {latency[quarter] / latency[n]:.2f}; FLOPs ratio {flops_ratio:.2f}; "
+        f"bound 1.3 x FLOPs ratio = {1.3 * flops_ratio:.2f}: {verdict(checks['ratio'])}.",
+        f"- {name}: median monotone in K (each K <= 1.05 x the next): {verdict(checks['runtime monotone'])}"
+        + (f" (exceeded after K = {bad})" if bad else "")
+        + ".",
+        f"- {name}: latency(K = N) / floor(K = N) = {latency[n] / floor[n]:.2f} (target <= 1.5 at widths >= 256): "
+        f"{verdict(checks['floor'])}.",
+        f"- {name}: deployed pass with pi_ms at K = N/4 {deployed[quarter]:.1f} us; the full net's deployed pass (every "
+        f"module, no selector) {full:.1f} us; speed-up {full / deployed[quarter]:.2f}x.",
+    ]
+
+
+def section(width: int, result: dict) -> tuple[list[str], dict[str, dict[str, bool]]]:
     medians, flops, n = result["medians"], result["flops"], result["n"]
     quarter = n // 4
     runtime, session, gemms = (medians[c] for c in ("runtime", "session", "gemms"))
     eager, floor, deployed = (medians[c] for c in ("eager", "floor", "deployed"))
+    compiled, compiled_deployed = medians["compiled"], medians["compiled deployed"]
     lines = [
         f"## module width {width}",
         "",
         "| K | runtime (us) | runtime / K=N | session alone (us) | eager torch (us) | "
         "ONNX Runtime Gemms alone (us) | floor (us) | runtime / floor | FLOPs (MACs) | FLOPs / K=N | "
-        "deployed pass with pi_ms (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "deployed pass with pi_ms (us) | compiled (us) | compiled / K=N | compiled / floor | "
+        "compiled deployed pass with pi_ms (us) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k in sorted(runtime):
         lines.append(
             f"| {k} | {runtime[k]:.1f} | {runtime[k] / runtime[n]:.2f} | {session[k]:.1f} | {eager[k]:.1f} | "
             f"{gemms[k]:.1f} | {floor[k]:.1f} | {runtime[k] / floor[k]:.2f} | {flops[k]:.0f} | {flops[k] / flops[n]:.2f} | "
-            f"{deployed[k]:.1f} |"
+            f"{deployed[k]:.1f} | {compiled[k]:.1f} | {compiled[k] / compiled[n]:.2f} | {compiled[k] / floor[k]:.2f} | "
+            f"{compiled_deployed[k]:.1f} |"
         )
-    flops_ratio, latency_ratio = flops[quarter] / flops[n], runtime[quarter] / runtime[n]
-    runtime_monotone, runtime_bad = monotone(runtime)
-    eager_monotone, eager_bad = monotone(eager)
-    speedup = result["full_deployed"] / deployed[quarter]
+    full = result["full_deployed"]
     checks = {
-        "ratio": latency_ratio <= 1.3 * flops_ratio,
-        "runtime monotone": runtime_monotone,
-        "floor": runtime[n] <= 1.5 * floor[n],
-        "eager monotone": eager_monotone,
-        "speedup": speedup > 1.0,
-        "speedup 2x": speedup >= 2.0,
+        "ONNX Runtime": backend_checks(runtime, deployed, full["runtime"], result),
+        "compiled": backend_checks(compiled, compiled_deployed, full["compiled"], result),
     }
-
-    def verdict(ok: bool) -> str:
-        return "**met**" if ok else "**missed**"
-
+    _, eager_bad = monotone(eager)
     lines += [
         "",
-        f"- latency(K = N/4) / latency(K = N) = {latency_ratio:.2f}; FLOPs ratio {flops_ratio:.2f}; bound 1.3 x FLOPs ratio "
-        f"= {1.3 * flops_ratio:.2f}: {verdict(checks['ratio'])}.",
-        f"- runtime median monotone in K (each K <= 1.05 x the next): {verdict(runtime_monotone)}"
-        + (f" (exceeded after K = {runtime_bad})" if runtime_bad else "")
-        + ".",
-        f"- latency(K = N) / floor(K = N) = {runtime[n] / floor[n]:.2f} (target <= 1.5 at widths >= 256): "
-        f"{verdict(checks['floor'])}.",
-        f"- eager torch median monotone in K: {verdict(eager_monotone)}"
+        *backend_lines("runtime (ONNX Runtime)", runtime, deployed, full["runtime"], result),
+        *backend_lines("compiled", compiled, compiled_deployed, full["compiled"], result),
+        f"- eager torch median monotone in K: {verdict(checks['compiled']['eager monotone'])}"
         + (f" (exceeded after K = {eager_bad})" if eager_bad else "")
         + ".",
-        f"- deployed pass with pi_ms at K = N/4: {deployed[quarter]:.1f} us; the full net's deployed pass (every module, no "
-        f"selector, its own session): {result['full_deployed']:.1f} us; speed-up {speedup:.2f}x.",
         f"- a mask the runtime was not prepared for, K = N/4 (medians over that K's masks; one call each): bound at its "
         f"first call, since a mask of its count pattern was prepared, {result['unprepared']['late'][quarter]:.1f} us; its "
         f"second call {result['unprepared']['bound'][quarter]:.1f} us; with no session of its pattern (the generic graph) "
-        f"{result['unprepared']['generic'][quarter]:.1f} us.",
+        f"{result['unprepared']['generic'][quarter]:.1f} us. (The compiled backend prepares nothing: every mask is its "
+        "column.)",
         f"- selector alone (pi_ms's scores and top-K, K = N/4): numpy {result['selectors']['numpy']:.1f} us, ONNX Runtime "
         f"session {result['selectors']['onnx']:.1f} us.",
         f"- at K = N, of the runtime's {runtime[n]:.1f} us: the Python call around the session (input checks and copies) "
@@ -328,7 +363,8 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, bool]]:
         f"- where the runtime's time goes: a fixed part of about {runtime[1] - floor[1]:.0f} us (runtime(K=1) - floor(K=1): "
         f"f(s), the module's mixing, the action head and the session call: K = 1 runs no routing), then "
         f"{(runtime[n] - runtime[1]) / (n - 1):.1f} us per added module against the floor's "
-        f"{(floor[n] - floor[1]) / (n - 1):.1f} us.",
+        f"{(floor[n] - floor[1]) / (n - 1):.1f} us; compiled: {compiled[1] - floor[1]:.0f} us, then "
+        f"{(compiled[n] - compiled[1]) / (n - 1):.1f} us per added module.",
         "",
     ]
     return lines, checks
@@ -349,13 +385,15 @@ def main() -> None:
     summary = [
         "## Targets by width",
         "",
-        "| width | " + " | ".join(TARGETS.values()) + " |",
-        "|---" * (len(TARGETS) + 1) + "|",
+        "| width | backend | " + " | ".join(TARGETS.values()) + " |",
+        "|---" * (len(TARGETS) + 2) + "|",
     ]
     for width in args.widths:
         lines, checks = section(width, measure(width, args.rounds, args.masks_per_k, args.seed))
         body += lines
-        summary.append(f"| {width} | " + " | ".join("met" if checks[key] else "missed" for key in TARGETS) + " |")
+        for backend, backend_checks_ in checks.items():
+            marks = " | ".join("met" if backend_checks_[key] else "missed" for key in TARGETS)
+            summary.append(f"| {width} | {backend} | {marks} |")
         print("\n".join(lines), flush=True)
     body += [*summary, ""]
     after = machine_load()
@@ -382,14 +420,19 @@ def main() -> None:
         "session on the same shared weights, bound to buffers (ONNX Runtime's own floor);",
         "- **floor**: the selected modules' matmuls alone, one numpy `x @ W` per module on the same weights, batch 1;",
         "- **deployed pass with pi_ms**: `ModularRuntime.act`: pi_ms's scores and the top-K in numpy, then the actor on "
-        "that mask (the whole step a board runs; pi_ms untrained, its mask on one env state).",
+        "that mask (the whole step a board runs; pi_ms untrained, its mask on one env state);",
+        "- **compiled**: the compiled backend (`sb3_modec.runtime.compiled.CompiledRuntime.run_actor`, numba "
+        f"{numba.__version__}, its module products BLAS calls through scipy {scipy.__version__}) on the same export and mask; "
+        "**compiled deployed pass with pi_ms**: its `act` (pi_ms's scores and top-K compiled too, then the actor).",
         "",
         f"{args.masks_per_k} random masks drawn per K, repeats dropped (K = N: one mask); each cell is the median of "
         f"{args.rounds} rounds x that K's masks; in every round each column runs all its calls in a row (in a shuffled "
         "order of the (K, mask) pairs, each mask once), as a control loop runs its policy, and the columns take turns "
-        "in an order drawn afresh each round (the full net's deployed pass and the selectors as blocks of their own).",
+        "in an order drawn afresh each round (the selectors as a block of their own); the deployed passes and the full "
+        "nets' deployed passes (every module, no selector) run once per K in their column's turn.",
         "",
-        "Targets (for the deployment runtime): latency(K = N/4) <= 1.3 x (FLOPs ratio) x latency(K = N) at widths 256 "
+        "Targets (for the deployment runtime, checked for each backend): latency(K = N/4) <= 1.3 x (FLOPs ratio) x "
+        "latency(K = N) at widths 256 "
         "and 1024; the median monotone in K (each K's at most 1.05 x the next K's); latency(K = N) <= 1.5 x the floor at "
         "widths >= 256; the eager column monotone too; the deployed pass at K = N/4 faster than the full net's, >= 2x at "
         "width 256.",
