@@ -10,7 +10,7 @@ import torch as th
 pytest.importorskip("numba", reason="needs the [jit] extra: pip install -e .[jit]")
 pytest.importorskip("onnx", reason="needs the [export] extra: pip install -e .[export]")
 
-from test_runtime import env_observations, tiny_model
+from test_runtime import env_observations, peaked_routing_export, tiny_model
 
 from sb3_modec.runtime import ModularRuntime
 from sb3_modec.runtime.compiled import CompiledRuntime
@@ -62,21 +62,9 @@ def test_every_mask_matches_the_eager_actor_and_the_onnx_backend(model, exported
 
 
 def test_peaked_routing_stays_finite(tmp_path):
-    """Routing probabilities below float32's range (a logit gap of 200 toward source 0 of every target): a mask of the
-    unlikely sources renormalises over their logits, as torch does."""
-    model = tiny_model()
-    net = model.policy.actor.base_net
-    with th.no_grad():
-        for head in net.routing_heads:
-            head.bias.copy_(200.0 * (th.arange(head.bias.numel()) % net.num_modules == 0).float())
-    export_runtime(model.policy, tmp_path / "export", num_states=2, max_masks=1, check=0)
-    obs = env_observations(1)[0]
-    mask = np.isin(np.arange(16), [1, 6, 11, 14])
-    tensors = {key: th.as_tensor(value).unsqueeze(0) for key, value in obs.items()}
-    with th.no_grad():
-        expected = model.policy.actor(tensors, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
-    assert np.isfinite(expected).all()
-    action = CompiledRuntime(tmp_path / "export").run_actor(obs["observation"], obs["task"], mask)
+    """Peaked routing (:func:`test_runtime.peaked_routing_export`): the compiled pass as torch."""
+    observation, mask, expected = peaked_routing_export(tmp_path / "export")
+    action = CompiledRuntime(tmp_path / "export").run_actor(observation["observation"], observation["task"], mask)
     np.testing.assert_allclose(action, expected, atol=1e-5)
 
 

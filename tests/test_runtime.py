@@ -398,23 +398,31 @@ def test_host_onnx_device_times_the_runtime_pass(model):
         assert calibration.device == "host-onnx" and [k for k, _ in calibration.samples] == list(range(1, 17))
 
 
-def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_path):
-    """Routing probabilities below float32's range (a logit gap of 200 toward source 0 of every target): a mask of the
-    unlikely sources renormalises over them, in the generic graph as in the specialised session and in torch."""
-    import torch as th
+def peaked_routing_export(folder: Path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """
+    An export whose routing probabilities fall below float32's range (a logit gap of 200 toward source 0 of every
+    target), and a mask of the unlikely sources, which the pass must renormalise over their logits.
 
+    :return: an observation, the mask and torch's (finite) action on them
+    """
     model = tiny_model()
     net = model.policy.actor.base_net
     with th.no_grad():
         for head in net.routing_heads:
             head.bias.copy_(200.0 * (th.arange(head.bias.numel()) % net.num_modules == 0).float())
-    export_runtime(model.policy, tmp_path / "export", num_states=2, max_masks=1, check=0)
+    export_runtime(model.policy, folder, num_states=2, max_masks=1, check=0)
     observation = env_observations(1)[0]
     mask = np.isin(np.arange(16), [1, 6, 11, 14])
     obs_tensor = {key: th.as_tensor(value).unsqueeze(0) for key, value in observation.items()}
     with th.no_grad():
         expected = model.policy.actor(obs_tensor, deterministic=True, mask=th.as_tensor(mask, dtype=th.float32))[0].numpy()
     assert np.isfinite(expected).all()
+    return observation, mask, expected
+
+
+def test_peaked_routing_stays_finite_on_the_generic_and_specialised_graphs(tmp_path):
+    """Peaked routing (:func:`peaked_routing_export`): the generic graph and the specialised session as torch."""
+    observation, mask, expected = peaked_routing_export(tmp_path / "export")
     with pytest.warns(UserWarning, match="no session of its count pattern"):
         generic = ModularRuntime(tmp_path / "export", masks=[]).run_actor(
             observation["observation"], observation["task"], mask

@@ -25,6 +25,25 @@ def check_budget(k: int, num_budgets: int) -> int:
     return int(k)
 
 
+def check_module_mask(mask: np.ndarray, total_modules: int) -> np.ndarray:
+    """
+    A module mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module.
+
+    :param mask: The mask (bool, or numbers 0 / 1)
+    :param total_modules: N
+    """
+    mask = np.asarray(mask)
+    if mask.shape != (total_modules,):
+        raise ValueError(f"a module mask must have shape ({total_modules},), got {mask.shape}")
+    if mask.dtype != bool:  # the deployed pass's own masks are bool: no value check needed
+        if not np.all((mask == 0) | (mask == 1)):
+            raise ValueError("module mask entries must be 0 or 1")
+        mask = mask.astype(bool)
+    if not mask.any():
+        raise ValueError("the module mask selects no module: K must be at least 1")
+    return mask
+
+
 def observation_k(observation: dict[str, np.ndarray]) -> int:
     """The module budget K of the package's Dict observation (``observation["budget"][0]``)."""
     return round(float(np.asarray(observation["budget"]).reshape(-1)[0]))

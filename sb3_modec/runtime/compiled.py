@@ -31,12 +31,12 @@ from typing import Union
 import numpy as np
 
 from sb3_modec.runtime import compiled_pass as kernels
-from sb3_modec.runtime.base import StepRuntime, check_budget
+from sb3_modec.runtime.base import check_module_mask
 from sb3_modec.runtime.masked_actor import WEIGHTS_FILE
-from sb3_modec.runtime.runtime import layer_count, load_manifest
+from sb3_modec.runtime.runtime import MoDeCStepRuntime, layer_count, load_manifest
 
 
-class CompiledRuntime(StepRuntime):
+class CompiledRuntime(MoDeCStepRuntime):
     """
     Batch-1 deployed pass of an exported MoDeC policy on numba-compiled functions: pi_ms's top-K mask (or pi_ims's
     greedy one), then only the selected modules.
@@ -81,22 +81,13 @@ class CompiledRuntime(StepRuntime):
         self._mask = np.zeros(self.total_modules, dtype=bool)
         self._has_iterative = iterative > 0
         # compile (or load from numba's cache) and run every function once: no step of an episode pays for it
-        self.act(self._observation_buffer, self._task_buffer, self.total_modules)
+        self._run_actor(self._select(self.total_modules))
         if self._has_iterative:
-            self.act_iterative(self._observation_buffer, self._task_buffer, 1)
+            self._run_actor(self._select_iterative(1))
 
     def check_mask(self, mask: np.ndarray) -> np.ndarray:
         """A mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module."""
-        mask = np.asarray(mask)
-        if mask.shape != (self.total_modules,):
-            raise ValueError(f"a module mask must have shape ({self.total_modules},), got {mask.shape}")
-        if mask.dtype != bool:
-            if not np.all((mask == 0) | (mask == 1)):
-                raise ValueError("module mask entries must be 0 or 1")
-            mask = mask.astype(bool)
-        if not mask.any():
-            raise ValueError("the module mask selects no module: K must be at least 1")
-        return mask
+        return check_module_mask(mask, self.total_modules)
 
     def prepare(self, masks: Iterable[np.ndarray], skip_missing: bool = False) -> int:
         """
@@ -139,19 +130,8 @@ class CompiledRuntime(StepRuntime):
         self._write_inputs(observation, task)
         return self._run_actor(np.ones(self.total_modules, dtype=bool))
 
-    def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        pi_ms's mask: the K best-scoring modules.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N
-        :return: (N,) bool mask with exactly K ones
-        """
-        self._write_inputs(observation, task)
-        return self._select(check_budget(k, self.total_modules)).copy()
-
     def _select(self, k: int) -> np.ndarray:
+        """pi_ms's top-K (into a mask buffer the next call reuses), for the inputs in the buffers and a checked K."""
         kernels.select_top_k(
             self._flat,
             self._table,
@@ -165,12 +145,8 @@ class CompiledRuntime(StepRuntime):
         )
         return self._mask
 
-    def select_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """pi_ims's greedy mask (MoDeC-I), as ``IterativeModuleSelector.select(deterministic=True)``: (N,) bool."""
-        self._write_inputs(observation, task)
-        return self._select_iterative(check_budget(k, self.total_modules)).copy()
-
     def _select_iterative(self, k: int) -> np.ndarray:
+        """pi_ims's greedy mask (into the same buffer), for the inputs in the buffers and a checked K."""
         if not self._has_iterative:
             raise ValueError(f"{self.folder} holds no pi_ims weights (ims0.w ...): export the model again")
         kernels.select_iterative(
@@ -185,24 +161,6 @@ class CompiledRuntime(StepRuntime):
             self._mask,
         )
         return self._mask
-
-    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        The deployed pass: pi_ms's top-K mask, then the actor with only those modules.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N (e.g. from the device adapter pi_da)
-        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
-            returns with the ``"ms"`` selector
-        """
-        self._write_inputs(observation, task)
-        return self._run_actor(self._select(check_budget(k, self.total_modules)))
-
-    def act_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """MoDeC-I's deployed pass: pi_ims's K sequential picks, then the actor with only those modules."""
-        self._write_inputs(observation, task)
-        return self._run_actor(self._select_iterative(check_budget(k, self.total_modules)))
 
     def __repr__(self) -> str:
         return f"CompiledRuntime({str(self.folder)!r}, {self.num_layers} x {self.num_modules} modules)"

@@ -24,7 +24,7 @@ from typing import Union
 import numpy as np
 import onnxruntime as ort
 
-from sb3_modec.runtime.base import StepRuntime
+from sb3_modec.runtime.base import StepRuntime, check_module_mask
 from sb3_modec.runtime.manifest import check_contents
 from sb3_modec.runtime.sessions import WARM_RUNS, BoundSession, session_options
 
@@ -129,18 +129,7 @@ class MaskedActorRuntime(StepRuntime):
 
     def check_mask(self, mask: np.ndarray) -> np.ndarray:
         """A mask as an (N,) bool array, with a ``ValueError`` for a wrong shape, non-0/1 entries or no module."""
-        mask = np.asarray(mask)
-        if mask.shape != (self.total_modules,):
-            raise ValueError(f"a module mask must have shape ({self.total_modules},), got {mask.shape}")
-        if mask.dtype == bool:  # the deployed pass's own masks: no value check needed
-            if not mask.any():
-                raise ValueError("the module mask selects no module: K must be at least 1")
-            return mask
-        if not np.all((mask == 0) | (mask == 1)):
-            raise ValueError("module mask entries must be 0 or 1")
-        if not mask.any():
-            raise ValueError("the module mask selects no module: K must be at least 1")
-        return mask.astype(bool)
+        return check_module_mask(mask, self.total_modules)
 
     @property
     def prepared(self) -> int:

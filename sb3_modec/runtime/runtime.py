@@ -35,6 +35,7 @@ Design, and the measurement behind it (numbers in ``docs/results/latency_vs_k.md
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Union
@@ -42,7 +43,7 @@ from typing import Union
 import numpy as np
 import onnxruntime as ort
 
-from sb3_modec.runtime.base import check_budget
+from sb3_modec.runtime.base import StepRuntime, check_budget
 from sb3_modec.runtime.manifest import read_manifest
 from sb3_modec.runtime.masked_actor import MaskedActorRuntime, check_actor_folder
 
@@ -68,7 +69,82 @@ def load_manifest(folder: Union[str, Path]) -> dict:
     return manifest
 
 
-class ModularRuntime(MaskedActorRuntime):
+class MoDeCStepRuntime(StepRuntime):
+    """
+    The deployed pass of a MoDeC export on either backend (:class:`ModularRuntime`,
+    :class:`~sb3_modec.runtime.compiled.CompiledRuntime`): pi_ms's (or pi_ims's) mask for K, then the actor on it.
+
+    A subclass sets ``total_modules`` (N) and provides, for the inputs in the step's buffers, :meth:`_select`,
+    :meth:`_select_iterative` and :meth:`_run_actor`.
+    """
+
+    total_modules: int
+
+    @abstractmethod
+    def _select(self, k: int) -> np.ndarray:
+        """pi_ms's top-K, an (N,) bool mask, for a checked K."""
+
+    @abstractmethod
+    def _select_iterative(self, k: int) -> np.ndarray:
+        """pi_ims's greedy mask, an (N,) bool mask, for a checked K."""
+
+    @abstractmethod
+    def _run_actor(self, mask: np.ndarray) -> np.ndarray:
+        """The actor's deterministic action on an (N,) bool mask."""
+
+    def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        pi_ms's mask: the K best-scoring modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: (N,) bool mask with exactly K ones
+        """
+        self._write_inputs(observation, task)
+        return self._select(check_budget(k, self.total_modules)).copy()
+
+    def select_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        pi_ims's greedy mask (MoDeC-I): K picks, each the most likely module not chosen yet given the picks so far
+        (eq. 5), as ``IterativeModuleSelector.select(deterministic=True)``.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: (N,) bool mask with exactly K ones
+        """
+        self._write_inputs(observation, task)
+        return self._select_iterative(check_budget(k, self.total_modules)).copy()
+
+    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        The deployed pass: pi_ms's top-K mask, then the actor with only those modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N (e.g. from the device adapter pi_da)
+        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
+            returns with the ``"ms"`` selector
+        """
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select(check_budget(k, self.total_modules)))
+
+    def act_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """
+        MoDeC-I's deployed pass: pi_ims's K sequential picks, then the actor with only those modules.
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: Number of modules, 1..N
+        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
+            returns with the ``"ims"`` selector
+        """
+        self._write_inputs(observation, task)
+        return self._run_actor(self._select_iterative(check_budget(k, self.total_modules)))
+
+
+class ModularRuntime(MaskedActorRuntime, MoDeCStepRuntime):
     """
     Batch-1 deployed pass of an exported MoDeC policy: pi_ms's top-K mask, then only the selected modules.
 
@@ -110,21 +186,9 @@ class ModularRuntime(MaskedActorRuntime):
         feed = {"observation": observation, "task": task, "k_fraction": np.ones((1, 1), np.float32)}
         self._selector.run(None, {**feed, "k": np.array([self.total_modules], np.int64)})
 
-    def select(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        pi_ms's mask: the K best-scoring modules.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N
-        :return: (N,) bool mask with exactly K ones
-        """
-        self._write_inputs(observation, task)
-        return self._select(k)
-
     def _select(self, k: int) -> np.ndarray:
-        """pi_ms's top-K as an (N,) bool mask, for the inputs in the buffers."""
-        k, fraction = self._budget(k)
+        """pi_ms's top-K as an (N,) bool mask, for the inputs in the buffers and a checked K."""
+        fraction = self._fraction(k)
         if self.selector == "onnx":
             feed = {
                 "observation": self._observation_buffer,
@@ -142,10 +206,9 @@ class ModularRuntime(MaskedActorRuntime):
         mask[indices] = True
         return mask
 
-    def _budget(self, k: int) -> tuple[int, np.float32]:
-        """K as an int, checked to lie in 1..N, and the selectors' K / N input."""
-        k = check_budget(k, self.total_modules)
-        return k, np.float32(k) / np.float32(self.total_modules)
+    def _fraction(self, k: int) -> np.float32:
+        """The selectors' K / N input (K checked by the caller)."""
+        return np.float32(k) / np.float32(self.total_modules)
 
     def _numpy_mlp(self, manifest: dict, prefix: str, inputs: int) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
         """An exported MLP's stacked ``[W; b]`` weights, its input buffer (``inputs`` values and the 1) and its layers'."""
@@ -175,24 +238,11 @@ class ModularRuntime(MaskedActorRuntime):
             x = buffer
         return out
 
-    def select_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        pi_ims's greedy mask (MoDeC-I): K picks, each the most likely module not chosen yet given the picks so far
-        (eq. 5), as ``IterativeModuleSelector.select(deterministic=True)``.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N
-        :return: (N,) bool mask with exactly K ones
-        """
-        self._write_inputs(observation, task)
-        return self._select_iterative(k)
-
     def _select_iterative(self, k: int) -> np.ndarray:
-        """pi_ims's greedy mask, for the inputs in the buffers."""
+        """pi_ims's greedy mask, for the inputs in the buffers and a checked K."""
         if self._ims is None:
             raise ValueError(f"{self.folder} holds no pi_ims weights (ims0.w ...): export the model again")
-        k, fraction = self._budget(k)
+        fraction = self._fraction(k)
         weights, x, hidden = self._ims
         self._write_selector_input(x, fraction)
         chosen = x[-1 - self.total_modules : -1]  # m_{0:i-1}, the last inputs before the bias's 1
@@ -202,32 +252,6 @@ class ModularRuntime(MaskedActorRuntime):
             pick = int(np.argmax(np.where(chosen > 0.5, -np.inf, logits)))
             chosen[pick] = 1.0
         return chosen > 0.5
-
-    def act_iterative(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        MoDeC-I's deployed pass: pi_ims's K sequential picks, then the actor with only those modules.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N
-        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
-            returns with the ``"ims"`` selector
-        """
-        self._write_inputs(observation, task)
-        return self._run_actor(self._select_iterative(k))
-
-    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """
-        The deployed pass: pi_ms's top-K mask, then the actor with only those modules.
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: Number of modules, 1..N (e.g. from the device adapter pi_da)
-        :return: the deterministic action in the env's bounds, what ``model.predict(obs, deterministic=True)``
-            returns with the ``"ms"`` selector
-        """
-        self._write_inputs(observation, task)
-        return self._run_actor(self._select(k))
 
     def __repr__(self) -> str:
         return (
