@@ -109,10 +109,7 @@ def parse_selectors(text: str) -> list[str]:
 
 
 def demo(args: argparse.Namespace) -> None:
-    """
-    Train MoDeC on the toy env with its phase schedule, then print its constrained evaluation on the simulated boards
-    and the host's deployment runtime (``host:onnx``, and its compiled backend ``host:jit`` where numba is installed).
-    """
+    """Train MoDeC on the toy env with its phase schedule, then print its constrained evaluation."""
     th.set_num_threads(args.threads)
     model = MoDeC(
         "MultiInputPolicy",
@@ -133,8 +130,6 @@ def demo(args: argparse.Namespace) -> None:
     if importlib.util.find_spec("onnx") is None or importlib.util.find_spec("onnxruntime") is None:
         devices = devices.replace("host:onnx", "host")
         print("The export extra (onnx, onnxruntime) is not installed: the host rows time the eager torch pass", flush=True)
-    elif importlib.util.find_spec("numba") is not None:  # the compiled backend's rows too (MoDeC's methods only)
-        devices += ",host:jit"
     results = evaluate_constrained(
         modec_methods(model.policy),
         parse_devices(devices, args.seed),
