@@ -1,7 +1,7 @@
 """Raw env steps/s per task, and MoDeC training steps/s against SAC with an MLP actor of similar FLOPs.
 
 Usage: python benchmarks/env_throughput.py [--envs toy mt3 highway] [--train-steps 60] [--repeats 3] [--threads 1]
-    [--ims-train-freq 4] [--rg-batch-size 64 32] [--beside "what else ran"]
+    [--ims-train-freq 4] [--rg-batch-size 64 32] [--joint-variant r2=ims_samples_per_state:2] [--beside "what else ran"]
 Writes docs/results/throughput.md, or ``--output`` (tables, MoDeC/SAC ratios of medians, the command and the machine).
 
 Raw env speed: the base env (no wrappers), random actions, resets included, ``--env-seconds`` per task with the
@@ -164,6 +164,7 @@ def train_speed(
     phases: list[str],
     ims_train_freq: int,
     rg_batch_sizes: list[int] | None = None,
+    joint_variants: dict[str, dict[str, Any]] | None = None,
     **kwargs: Any,
 ) -> dict[str, Any]:
     """Median training steps/s of MoDeC (per phase) and SAC on the wrapped env, plus the actors' multiply-adds."""
@@ -174,6 +175,8 @@ def train_speed(
     for rg_batch_size in (rg_batch_sizes or []) if "joint" in phases else []:
         name = f"MoDeC joint f{ims_train_freq}-rg{rg_batch_size}"
         variants[name] = dict(PHASES["joint"], ims_train_freq=ims_train_freq, rg_batch_size=rg_batch_size)
+    for label, arguments in (joint_variants or {}).items() if "joint" in phases else []:
+        variants[f"MoDeC joint f{ims_train_freq}-{label}"] = dict(PHASES["joint"], ims_train_freq=ims_train_freq, **arguments)
     models: dict[str, Any] = {
         name: MoDeC("MultiInputPolicy", make_modec_env(env_id, **kwargs), **arguments, **common)
         for name, arguments in variants.items()
@@ -227,6 +230,15 @@ def train_speed(
         "modec_arch": f"{base_net.num_layers} x {base_net.num_modules} modules of width {base_net.module_width}",
         "critic": critic_arch,
     }
+
+
+def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
+    """``LABEL=KEY:VALUE[,KEY:VALUE]`` -> (label, {key: value}), each value read as YAML (ints, floats, ...)."""
+    label, _, assignments = spec.partition("=")
+    pairs = [assignment.partition(":") for assignment in assignments.split(",") if assignment]
+    if not label or not pairs or any(not key or not separator for key, separator, _ in pairs):
+        raise ValueError(f"--joint-variant expects LABEL=KEY:VALUE[,KEY:VALUE], got {spec!r}")
+    return label, {key: yaml.safe_load(value) for key, _, value in pairs}
 
 
 def cpu_model() -> str:
@@ -312,6 +324,10 @@ def write_report(args: argparse.Namespace, raw: dict[str, list], trained: dict[s
             + "; ".join(f"{ENVS[name][0]} {result['schedule']}" for name, result in trained.items())
             + "), from the per-phase medians; 'schedule fN' with the joint phase at `ims_train_freq=N`. 'fN-rgB': also",
             "L_RG on minibatches of B picks (`rg_batch_size=B`; pi_ims's updates keep `ims_batch_size`).",
+            *(
+                f"'fN-{label}': also {', '.join(f'`{key}={value}`' for key, value in arguments.items())}."
+                for label, arguments in args.joint_variants.items()
+            ),
         ]
     lines += [
         "",
@@ -358,12 +374,21 @@ def main() -> None:
         default=[],
         help="also time that joint phase with L_RG on each of these minibatch sizes",
     )
+    parser.add_argument(
+        "--joint-variant",
+        dest="joint_variants",
+        action="append",
+        default=[],
+        metavar="LABEL=KEY:VALUE[,KEY:VALUE]",
+        help="also time the joint phase (at --ims-train-freq) with these MoDeC arguments, e.g. r2=ims_samples_per_state:2",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-train", action="store_true", help="only measure the raw envs")
     parser.add_argument("--beside", default="", help="what else ran on the machine meanwhile (written to the page)")
     parser.add_argument("--output", type=Path, default=RESULTS, help="the page to write")
     args = parser.parse_args()
+    args.joint_variants = dict(parse_variant(spec) for spec in args.joint_variants)
     th.set_num_threads(args.threads)
     args.load_start = os.getloadavg()[0]
     start = time.perf_counter()
@@ -379,6 +404,7 @@ def main() -> None:
                 args.phases,
                 args.ims_train_freq,
                 args.rg_batch_size,
+                args.joint_variants,
                 **ENVS[name][2],
             )
     write_report(args, raw, trained, time.perf_counter() - start)
