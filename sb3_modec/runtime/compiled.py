@@ -7,11 +7,10 @@ its ``manifest.json`` and ``weights.bin``: a step is pi_ms's scores and top-K, t
 compiled call (:mod:`sb3_modec.runtime.compiled_pass`) on the weights file as it lies. Why a second backend, and
 the measurements behind it (``benchmarks/latency_vs_k.py``, ``docs/results/latency_vs_k.md``):
 
-* On ONNX Runtime the batch-1 pass of a 4 x 4 x 256 actor spends about as long outside the module ``Gemm`` s as in
-  them (each of a template's 40-65 nodes costs its dispatch, and more when the machine's caches are cold), so its
-  latency at K = N / 4 stays near half of K = N's and the full pass about twice the selected matmuls alone; at width
-  1024, ONNX Runtime's ``Gemm`` on weights it may not pack (they are bound per mask, shared by every template) runs
-  about 1.6 x slower than a BLAS ``sgemv``.
+* On ONNX Runtime every node of a template graph costs its dispatch (more when the machine's caches are cold), and
+  the routing network alone is a chain of small nodes, so the pass at small K costs far more than its products; and
+  a ``Gemm`` on weights it may not pack (they are bound per mask, shared by every template) runs slower than a BLAS
+  ``sgemv`` on wide modules.
 * Compiled, the module products are ``sgemv`` calls on the weights in place and nothing between them dispatches:
   the latency follows the selected modules' products, and any mask runs at the speed of its module count, with no
   session to build or bind (no mask is prepared, none is missed, :attr:`misses` and :attr:`late_bindings` stay 0).
