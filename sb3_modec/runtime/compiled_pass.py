@@ -137,7 +137,17 @@ def _softmax(values: np.ndarray) -> None:
 
 
 @nb.njit(cache=True)
-def _routing_head(flat, table, dims, head, hidden, routing_input, condition, logits, probs):
+def _routing_head(
+    flat: np.ndarray,
+    table: np.ndarray,
+    dims: np.ndarray,
+    head: int,
+    hidden: np.ndarray,
+    routing_input: np.ndarray,
+    condition: np.ndarray,
+    logits: np.ndarray,
+    probs: np.ndarray,
+) -> None:
     """
     Routing head ``head``: its logits into ``logits`` (flat, head-major, M x M per head, M for the last), and for a
     head before the last its softmax over each target's sources into ``probs`` (flat, head-major), which conditions
@@ -158,7 +168,17 @@ def _routing_head(flat, table, dims, head, hidden, routing_input, condition, log
 
 
 @nb.njit(cache=True)
-def _mix(logits, sources, count, active, targets, rows, out, weights, width):
+def _mix(
+    logits: np.ndarray,
+    sources: np.ndarray,
+    count: int,
+    active: np.ndarray,
+    targets: np.ndarray,
+    rows: int,
+    out: np.ndarray,
+    weights: np.ndarray,
+    width: int,
+) -> None:
     """
     Routed inputs ``out[t] = ReLU(sum_s w_ts sources[s])`` (flat, W per row) for the target modules
     ``targets[:rows]``: ``w_t`` the softmax over the routing logits (row-major, M per target) of the active sources
@@ -178,7 +198,7 @@ def _mix(logits, sources, count, active, targets, rows, out, weights, width):
 
 
 @nb.njit(cache=True)
-def _selected(mask, layer, m, targets):
+def _selected(mask: np.ndarray, layer: int, m: int, targets: np.ndarray) -> int:
     """Write the module indices of layer ``layer``'s selected modules into ``targets``; return how many there are."""
     selected = 0
     for j in range(m):
@@ -189,7 +209,21 @@ def _selected(mask, layer, m, targets):
 
 
 @nb.njit(cache=True)
-def _routing_heads(flat, table, dims, done, needed, encoded, task, embedding, hidden, routing_input, condition, logits, probs):
+def _routing_heads(
+    flat: np.ndarray,
+    table: np.ndarray,
+    dims: np.ndarray,
+    done: int,
+    needed: int,
+    encoded: np.ndarray,
+    task: np.ndarray,
+    embedding: np.ndarray,
+    hidden: np.ndarray,
+    routing_input: np.ndarray,
+    condition: np.ndarray,
+    logits: np.ndarray,
+    probs: np.ndarray,
+) -> int:
     """Run routing heads ``done .. needed - 1`` (the first call also the routing input e = ReLU(f(s, task) * h(task))
     and the hidden layer); return ``needed``."""
     for head in range(done, needed):
@@ -205,7 +239,7 @@ def _routing_heads(flat, table, dims, done, needed, encoded, task, embedding, hi
 
 
 @nb.njit(cache=True)
-def _action_head(flat, table, unit_bounds, latent, action):
+def _action_head(flat: np.ndarray, table: np.ndarray, unit_bounds: int, latent: np.ndarray, action: np.ndarray) -> None:
     """tanh of the Gaussian's mean on the latent, unscaled into the env's bounds (SB3's ``unscale_action``) unless they
     are [-1, 1], and clipped to them against rounding."""
     _linear(flat, table, MU_W, latent, action, False)
@@ -219,7 +253,16 @@ def _action_head(flat, table, unit_bounds, latent, action):
 
 
 @nb.njit(cache=True)
-def actor_pass(flat, table, dims, observation, task, mask, scratch, action):
+def actor_pass(
+    flat: np.ndarray,
+    table: np.ndarray,
+    dims: np.ndarray,
+    observation: np.ndarray,
+    task: np.ndarray,
+    mask: np.ndarray,
+    scratch: np.ndarray,
+    action: np.ndarray,
+) -> None:
     """
     The deterministic action of the soft-modular actor on one mask, in the env's bounds.
 
@@ -293,7 +336,7 @@ def actor_pass(flat, table, dims, observation, task, mask, scratch, action):
 
 
 @nb.njit(cache=True)
-def _mlp(flat, table, first, num_layers, x, scratch):
+def _mlp(flat: np.ndarray, table: np.ndarray, first: int, num_layers: int, x: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """An exported MLP (ReLU between its layers) on the (1, in) row ``x``; returns its output, a view of ``scratch``."""
     half = scratch.shape[0] // 2
     for layer in range(num_layers):
@@ -305,7 +348,7 @@ def _mlp(flat, table, first, num_layers, x, scratch):
 
 
 @nb.njit(cache=True)
-def _selector_input(observation, task, fraction, inputs):
+def _selector_input(observation: np.ndarray, task: np.ndarray, fraction: np.float32, inputs: np.ndarray) -> None:
     """Write ``(state, task, K / N)`` at the head of the (1, in) selector input row ``inputs``."""
     states, tasks = observation.shape[1], task.shape[1]
     inputs[0, :states] = observation[0]
@@ -314,7 +357,17 @@ def _selector_input(observation, task, fraction, inputs):
 
 
 @nb.njit(cache=True)
-def select_top_k(flat, table, dims, observation, task, k, inputs, work, mask):
+def select_top_k(
+    flat: np.ndarray,
+    table: np.ndarray,
+    dims: np.ndarray,
+    observation: np.ndarray,
+    task: np.ndarray,
+    k: int,
+    inputs: np.ndarray,
+    work: np.ndarray,
+    mask: np.ndarray,
+) -> None:
     """
     pi_ms's mask: its scores of the N modules on ``(state, task, K / N)``, the K best set in ``mask`` ((N,) bool).
 
@@ -332,7 +385,17 @@ def select_top_k(flat, table, dims, observation, task, k, inputs, work, mask):
 
 
 @nb.njit(cache=True)
-def select_iterative(flat, table, dims, observation, task, k, inputs, work, mask):
+def select_iterative(
+    flat: np.ndarray,
+    table: np.ndarray,
+    dims: np.ndarray,
+    observation: np.ndarray,
+    task: np.ndarray,
+    k: int,
+    inputs: np.ndarray,
+    work: np.ndarray,
+    mask: np.ndarray,
+) -> None:
     """
     pi_ims's greedy mask (eq. 5): K picks, each the most likely module not chosen yet given the picks so far.
 
