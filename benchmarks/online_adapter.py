@@ -52,9 +52,9 @@ class SlowedDevice(Device):
     def __init__(self, inner: Device, factor: float, slow_from: int) -> None:
         super().__init__(name=inner.name, simulated=inner.simulated)
         self.inner, self.factor, self.slow_from = inner, factor, slow_from
-        # the evaluation builds the deployment runtime's pass for a device that runs it (host:onnx)
+        # the evaluation builds the deployment runtime's pass for a device that runs it (host:onnx, host:jit)
         self.runs_runtime = getattr(inner, "runs_runtime", False)
-        self.threads = getattr(inner, "threads", 1)
+        self.threads, self.backend = getattr(inner, "threads", 1), getattr(inner, "backend", "onnx")
         self.log: list[tuple[int, float]] = []
 
     @property

@@ -524,3 +524,35 @@ def test_an_episodes_first_pass_runs_once_untimed_on_the_runtime(model):
     calls = runtime.calls
     cell = run_cell(method, load_device("host:onnx"), make_modec_env(ENV_ID), 100.0, 2)
     assert cell.steps > 2 and runtime.calls - calls == cell.steps + 2
+
+
+def test_a_passes_cost_is_counted_after_its_timed_call(model):
+    """On the runtime the analytical cost (``RuntimePass.cost``: torch ops) is not counted before the timed call: a
+    measuring device never reads it, so it is counted when the step records it; a device that reads it still gets it."""
+    from sb3_modec.devices import Device, load_device
+    from sb3_modec.evaluation import run_cell
+    from sb3_modec.evaluation.methods import Method
+
+    class CostRecorder(Device):
+        def __init__(self, read_cost: bool) -> None:
+            super().__init__(name="host-onnx", simulated=False)
+            self.inner, self.runs_runtime, self.threads = load_device("host:onnx"), True, 1
+            self.read_cost, self.counted_before, self.ks = read_cost, [], []
+
+        @property
+        def description(self) -> str:
+            return self.inner.description
+
+        def latency_ms(self, cost, run_pass):
+            self.counted_before.append("cost" in vars(run_pass))  # the cached count, if it ran
+            if self.read_cost:
+                self.ks.append((cost.k, run_pass.k))
+            return self.inner.latency_ms(cost, run_pass)
+
+    method = Method("MoDeC", model.policy, "ms")
+    measuring, reading = CostRecorder(read_cost=False), CostRecorder(read_cost=True)
+    cell = run_cell(method, measuring, make_modec_env(ENV_ID), 100.0, 2)
+    assert len(measuring.counted_before) == cell.steps > 2 and not any(measuring.counted_before)
+    assert cell.mean_flops > 0  # counted after the call, for the step's record
+    run_cell(method, reading, make_modec_env(ENV_ID), 100.0, 1)
+    assert reading.ks and all(k == expected for k, expected in reading.ks)

@@ -10,6 +10,7 @@ snapshot of the weights at the first use, so an evaluation must not train the po
 
 from __future__ import annotations
 
+import functools
 import tempfile
 import weakref
 from collections.abc import Sequence
@@ -169,8 +170,13 @@ class RuntimePass(PolicyPass):
                 mask = policy.select_mask(self.obs, deterministic=True).cpu().numpy() > 0.5
         self._mask = mask
         self.mask = th.as_tensor(mask, dtype=th.float32)
-        self.cost = policy.pass_cost(self.mask)
-        self.k = self.cost.k
+        self.k = int(np.count_nonzero(mask))
+
+    @functools.cached_property
+    def cost(self) -> PassCost:  # type: ignore[override]
+        """The pass's analytical cost, counted when first read: by the evaluation's step, after the timed call (a host
+        device does not read it, see :meth:`sb3_modec.evaluation.steps.EpisodeSteps.step`)."""
+        return self.policy.pass_cost(self.mask)
 
     def prepare_session(self) -> int:
         """Build the session of this pass's mask if it has none (and its pattern a template); return how many were built."""
@@ -257,8 +263,12 @@ class BaselineRuntimePass:
             self.configuration = runtime.choose(self._observation, self._task, self.k)
         else:  # D2NN's mask, DRNet's edge gates (the K of the observation is only checked)
             self.configuration = th.as_tensor(runtime.choose(self._observation, self._task), dtype=th.float32)
-        self.cost: PassCost = policy.pass_cost(self.configuration)
         self._env_action: Optional[np.ndarray] = None
+
+    @functools.cached_property
+    def cost(self) -> PassCost:
+        """The pass's analytical cost, counted when first read: after the timed call, as :attr:`RuntimePass.cost`."""
+        return self.policy.pass_cost(self.configuration)
 
     def prepare_session(self) -> int:
         """

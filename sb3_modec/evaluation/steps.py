@@ -17,14 +17,14 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any, Optional, cast
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 
 from sb3_modec.common.wrappers import MAX_TIME_BUDGET_MS, BudgetWrapper
-from sb3_modec.devices import Device
+from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.calibration import (
     DEFAULT_QUANTILE,
@@ -171,8 +171,23 @@ class EpisodeSteps:
         if runtime is None:
             return self.device.latency_ms(step.cost, step), None, False
         misses, late = runtime.misses, runtime.late_bindings
-        latency = self.device.latency_ms(step.cost, step)
+        latency = self.device.latency_ms(cast(PassCost, _CostWhenRead(step)), step)
         return latency, runtime.misses > misses, runtime.late_bindings > late
+
+
+class _CostWhenRead:
+    """
+    A runtime pass's :class:`PassCost` for the device, counted only if the device reads it: a measuring device does
+    not, so the count (``RuntimePass.cost``: a few hundred small torch ops and Python calls) runs after the timed call.
+    Run right before it, that count slowed the compiled backend's pass and thickened its tail
+    (``benchmarks/pre_call_work.py``); a deployed controller never counts it.
+    """
+
+    def __init__(self, step: Any) -> None:
+        self._step = step
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._step.cost, name)
 
 
 @contextmanager
