@@ -33,6 +33,7 @@ from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
     EVAL_QUANTILE,
     EVAL_SAMPLES_PER_K,
+    MEASURED_QUANTILE,
     METHOD_SUFFIXES,
     EvaluationMethod,
     Method,
@@ -287,7 +288,11 @@ def add_calibration_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples-per-k", type=int, default=EVAL_SAMPLES_PER_K, help="calibration samples per K")
     parser.add_argument("--penalty", type=float, default=EVAL_PENALTY, help="p of eq. 13 (<= 0)")
     parser.add_argument(
-        "--quantile", type=float, default=EVAL_QUANTILE, help="latency percentile the calibration targets, in (0, 1)"
+        "--quantile",
+        type=float,
+        default=None,
+        help=f"latency percentile the calibration targets, in (0, 1) (default: {EVAL_QUANTILE} on a simulated device, "
+        f"{MEASURED_QUANTILE} on a measured one)",
     )
     parser.add_argument(
         "--safety-margin",

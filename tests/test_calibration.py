@@ -17,7 +17,13 @@ from sb3_modec.devices.calibration import (
     spread_factor,
 )
 from sb3_modec.evaluation import Method
-from sb3_modec.evaluation.methods import EVAL_QUANTILE, EVAL_SAMPLES_PER_K, calibrate_method
+from sb3_modec.evaluation.methods import (
+    EVAL_QUANTILE,
+    EVAL_SAMPLES_PER_K,
+    MEASURED_QUANTILE,
+    calibrate_method,
+    default_quantile,
+)
 from sb3_modec.evaluation.states import rollout_states
 from sb3_modec.evaluation.steps import env_action, episode_latency_samples
 
@@ -186,6 +192,23 @@ def test_measured_devices_calibrate_for_a_least_time(model, monkeypatch):
     assert [k for k, _ in slow.samples] == list(range(1, 17)) * (len(slow.samples) // 16)
     with pytest.raises(ValueError, match="min_seconds"):
         calibrate_method(method, measured, make_modec_env(ENV_ID), samples_per_k=2, min_seconds=-1.0)
+
+
+def test_measured_devices_target_a_tighter_percentile_by_default(model):
+    """A calibration targets EVAL_QUANTILE on a simulated device and MEASURED_QUANTILE (higher: headroom for drift) on
+    a measured one, unless given a quantile; the targets follow it."""
+    measured, simulated = JitterDevice(sigma=0.3), JitterDevice(sigma=0.3)
+    measured.simulated = False
+    method = Method("MoDeC", model.policy, "ms")
+    assert MEASURED_QUANTILE > EVAL_QUANTILE
+    assert default_quantile(simulated) == EVAL_QUANTILE and default_quantile(measured) == MEASURED_QUANTILE
+    assert default_quantile(measured, 0.9) == default_quantile(simulated, 0.9) == 0.9
+    kwargs = dict(samples_per_k=32, min_seconds=0)  # 512 samples: enough for a pooled bound of either percentile
+    tight = calibrate_method(method, measured, make_modec_env(ENV_ID), **kwargs)
+    usual = calibrate_method(method, measured, make_modec_env(ENV_ID), quantile=EVAL_QUANTILE, **kwargs)
+    assert tight.quantile == MEASURED_QUANTILE and usual.quantile == EVAL_QUANTILE
+    assert calibrate_method(method, simulated, make_modec_env(ENV_ID), samples_per_k=4).quantile == EVAL_QUANTILE
+    assert tight.adapter.min_budget_ms > usual.adapter.min_budget_ms  # a higher percentile of the same jitter
 
 
 class CountingAdapter(DeviceAdapter):

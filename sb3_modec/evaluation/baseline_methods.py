@@ -46,7 +46,7 @@ from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
 from sb3_modec.devices.calibration import PassFactory, collect_latency_samples, latency_targets
-from sb3_modec.evaluation.methods import EVAL_QUANTILE
+from sb3_modec.evaluation.methods import default_quantile
 from sb3_modec.evaluation.results import Budget, Calibration
 from sb3_modec.evaluation.states import DEFAULT_NUM_STATES, rollout_states
 
@@ -283,7 +283,7 @@ def calibrate_conditions(
     safety_margin: Optional[float] = None,
     seed: int = 0,
     num_states: int = DEFAULT_NUM_STATES,
-    quantile: float = EVAL_QUANTILE,
+    quantile: Optional[float] = None,
 ) -> list[Calibration]:
     """
     The latency target of each model of a per-condition method on a device (see the module docstring).
@@ -299,9 +299,11 @@ def calibrate_conditions(
     :param safety_margin: ``None``: measured spread; a number: a fixed margin (as for the adapters)
     :param seed: Seed of the rollouts' first reset
     :param num_states: Number of distinct env states
-    :param quantile: The latency percentile targeted
+    :param quantile: The latency percentile targeted (``None``: the device's default,
+        :func:`~sb3_modec.evaluation.methods.default_quantile`)
     :return: One calibration per model, its ``latency_target_ms`` set and no adapter
     """
+    quantile = default_quantile(device, quantile)
     n = method.total_modules
     calibrations = []
     for target in method.models:

@@ -53,7 +53,6 @@ from sb3_modec.evaluation.baseline_methods import PerConditionMethod, calibrate_
 from sb3_modec.evaluation.episodes import EpisodeStats, episode_success, random_policy_episodes
 from sb3_modec.evaluation.methods import (
     EVAL_PENALTY,
-    EVAL_QUANTILE,
     EVAL_SAMPLES_PER_K,
     EvaluationMethod,
     calibrate_method,
@@ -303,7 +302,9 @@ def plan_device(
     return DevicePlan(device, calibrations, [*checked, *moving], derived, conditions)
 
 
-def check_settings(names: Sequence[str], num_devices: int, n_episodes: int, quantile: float, on_infeasible: str) -> None:
+def check_settings(
+    names: Sequence[str], num_devices: int, n_episodes: int, quantile: Optional[float], on_infeasible: str
+) -> None:
     """The checks of :func:`evaluate_constrained`'s arguments that run before any calibration (``ValueError``)."""
     if len(names) == 0 or len(set(names)) != len(names):
         raise ValueError(f"give at least one method, with unique names; got {list(names)}")
@@ -311,7 +312,7 @@ def check_settings(names: Sequence[str], num_devices: int, n_episodes: int, quan
         raise ValueError("no devices to evaluate on")
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    if not 0 < quantile < 1:
+    if quantile is not None and not 0 < quantile < 1:
         raise ValueError(f"the calibration's quantile must be in (0, 1), got {quantile}")
     if on_infeasible not in ON_INFEASIBLE_CELLS:
         raise ValueError(f"on_infeasible must be one of {ON_INFEASIBLE_CELLS}, got {on_infeasible!r}")
@@ -326,7 +327,7 @@ def evaluate_constrained(
     num_budgets: int = DEFAULT_NUM_BUDGETS,
     samples_per_k: int = EVAL_SAMPLES_PER_K,
     penalty: float = EVAL_PENALTY,
-    quantile: float = EVAL_QUANTILE,
+    quantile: Optional[float] = None,
     safety_margin: Optional[float] = None,
     on_infeasible: str = "skip",
     seed: int = 0,
@@ -356,7 +357,9 @@ def evaluate_constrained(
     :param num_budgets: Number of derived budgets per device
     :param samples_per_k: Calibration samples per K
     :param penalty: p of eq. 13 for the adapters
-    :param quantile: The latency percentile every calibration targets (adapters and per-condition models alike)
+    :param quantile: The latency percentile every calibration targets (adapters and per-condition models alike;
+        ``None``: each device's default, :func:`~sb3_modec.evaluation.methods.default_quantile`: 0.99 on a simulated
+        device, 0.995 on a measured one)
     :param safety_margin: ``None`` (default): each adapter's headroom is measured from the spread of its device's
         samples (:func:`~sb3_modec.devices.calibration.spread_factor`); a number >= 0: that fixed fraction instead
     :param on_infeasible: ``"skip"`` or ``"min_k"``, see the module docstring

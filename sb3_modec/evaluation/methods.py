@@ -39,10 +39,18 @@ from sb3_modec.modec.policies import MoDeCPolicy
 LEARNED_SELECTORS = ("ms", "ims")
 #: Method name of each selector, after the model's name
 METHOD_SUFFIXES = {"ms": "", "ims": "-I", "random": " (random modules)", "full": " (full net)"}
-#: The latency percentile the evaluation's adapters target: the paper's 1% violation rate. A higher one (0.995) was
-#: tried on the host at 32 samples per K: its bound is then the largest of 512 samples (the 2nd of 1024), and two
-#: spikes of 3 ms set a 5.7x safety margin (``--quantile`` sets another).
+#: The latency percentile the evaluation's adapters target on a simulated device: the paper's 1% violation rate
+#: (``--quantile`` sets another). A simulated device's jitter is the same at calibration and in the cells, so a
+#: cell's expected violation rate is then at most 1%.
 EVAL_QUANTILE = 0.99
+#: The percentile targeted on a measured device (the host): a tighter one, for headroom. A measured device drifts
+#: between its calibration and the cells (docs/results/host_stability.md), and at 0.99 a cell's expected rate sits
+#: at the 1% goal, so drift put cells of the host over it (docs/results/host_constrained.md compares the two on the
+#: same models). Each K's own bound of it needs 460 samples (:func:`bound_sample_count`), which the measured
+#: device's :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS` of sampling give on the host. (At 32
+#: samples per K, before the calibration sampled for a least time, 0.995 made the bound the largest of 512 samples,
+#: and two spikes of 3 ms set a 5.7x safety margin.)
+MEASURED_QUANTILE = 0.995
 #: The evaluation's calibration (see :func:`calibrate_method`) samples each K at least this often: enough for each
 #: K's own bound of :data:`EVAL_QUANTILE` (:func:`~sb3_modec.devices.calibration.bound_sample_count`, 230), so that
 #: every device, simulated ones included, gets per-K targets. With 32 per K (before) the simulated boards took the
@@ -53,6 +61,16 @@ EVAL_QUANTILE = 0.99
 #: targets that are not monotone in K.
 EVAL_SAMPLES_PER_K = bound_sample_count(EVAL_QUANTILE, DEFAULT_CONFIDENCE)
 EVAL_PENALTY = -3.0
+
+
+def default_quantile(device: Device, quantile: Optional[float] = None) -> float:
+    """
+    The latency percentile a calibration on ``device`` targets: ``quantile`` if given, else :data:`EVAL_QUANTILE` on
+    a simulated device and :data:`MEASURED_QUANTILE` on a measured one.
+    """
+    if quantile is not None:
+        return quantile
+    return EVAL_QUANTILE if device.simulated else MEASURED_QUANTILE
 
 
 class EvaluationMethod(Protocol):
@@ -226,7 +244,7 @@ def calibrate_method(
     penalty: float = EVAL_PENALTY,
     safety_margin: Optional[float] = None,
     seed: int = 0,
-    quantile: float = EVAL_QUANTILE,
+    quantile: Optional[float] = None,
     min_seconds: Optional[float] = None,
 ) -> Calibration:
     """
@@ -265,12 +283,14 @@ def calibrate_method(
     :param penalty: p of eq. 13
     :param safety_margin: ``None`` (default): measured spread; a number >= 0: a fixed margin instead
     :param seed: Seed of the calibration episodes' first reset
-    :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``)
+    :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``;
+        ``None``: the device's default, :func:`default_quantile`)
     :param min_seconds: Sample for at least this many seconds (``None``: the default above; 0: ``samples_per_k``
         rounds only)
     """
     if min_seconds is None:
         min_seconds = 0.0 if device.simulated else DEFAULT_MEASURED_SECONDS
+    quantile = default_quantile(device, quantile)
     if getattr(device, "runs_runtime", False):  # export on the states the policy visits
         from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime, runtime_settings
 
