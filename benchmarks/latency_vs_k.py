@@ -75,12 +75,12 @@ ONCE_PER_K = ("deployed", "full", "compiled deployed", "compiled full")
 def machine_load() -> str:
     """The load average and the busiest other processes (the machine is shared: say what ran beside the run)."""
     load = " / ".join(f"{value:.1f}" for value in os.getloadavg())
-    rows = subprocess.run(["ps", "-eo", "pcpu,args", "--sort=-pcpu"], capture_output=True, text=True, check=False).stdout
-    mine = os.getpid()
+    rows = subprocess.run(["ps", "-eo", "pid,pcpu,args", "--sort=-pcpu"], capture_output=True, text=True, check=False).stdout
+    mine = str(os.getpid())
     busy = []
     for line in rows.splitlines()[1:]:
-        cpu, _, command = line.strip().partition(" ")
-        if float(cpu or 0) >= 10 and str(mine) not in command and "ps -eo" not in command:
+        pid, cpu, command = [*line.split(None, 2), "", ""][:3]
+        if pid != mine and float(cpu or 0) >= 10 and "ps -eo" not in command:
             busy.append(f"{cpu}% `{command.strip()[:90]}`")
     return f"load average (1 / 5 / 15 min) {load}; other processes >= 10% CPU: " + ("; ".join(busy[:6]) or "none")
 
