@@ -31,6 +31,7 @@ configuration it picks either way, so simulated devices model it and its FLOPs a
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import ClassVar, Optional, Union
@@ -123,8 +124,12 @@ class BaselinePass:
         chosen = {**observation, "budget": np.array([self.k, 0.0], dtype=np.float32)}
         self.obs, _ = policy.obs_to_tensor(chosen)
         self.configuration = policy.configuration(chosen)
-        self.cost: PassCost = policy.pass_cost(self.configuration)
         self.action: Optional[th.Tensor] = None
+
+    @functools.cached_property
+    def cost(self) -> PassCost:
+        """The pass's analytical cost, counted when first read, as :attr:`~sb3_modec.evaluation.methods.PolicyPass.cost`."""
+        return self.policy.pass_cost(self.configuration)
 
     def __call__(self) -> th.Tensor:
         with th.no_grad():

@@ -12,6 +12,7 @@ over many env states (:func:`calibrate_method`).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -46,7 +47,7 @@ EVAL_QUANTILE = 0.99
 #: The percentile targeted on a measured device (the host): a tighter one, for headroom. A measured device drifts
 #: between its calibration and the cells (docs/results/host_stability.md), and at 0.99 a cell's expected rate sits
 #: at the 1% goal, so drift put cells of the host over it (docs/results/host_constrained.md compares the two on the
-#: same models). Each K's own bound of it needs 460 samples (:func:`bound_sample_count`), which the measured
+#: same models). Each K's own bound of it needs ``bound_sample_count(MEASURED_QUANTILE)`` samples, which the measured
 #: device's :data:`~sb3_modec.devices.calibration.DEFAULT_MEASURED_SECONDS` of sampling give on the host. (At 32
 #: samples per K, before the calibration sampled for a least time, 0.995 made the bound the largest of 512 samples,
 #: and two spikes of 3 ms set a 5.7x safety margin.)
@@ -182,8 +183,16 @@ class PolicyPass:
         with th.no_grad():
             mask = policy.select_mask(self.obs, deterministic=True)
         self.mask = policy.actor.base_net.full_mask(policy.device) if mask is None else mask
-        self.cost: PassCost = policy.pass_cost(self.mask)
         self.action: Optional[th.Tensor] = None
+
+    @functools.cached_property
+    def cost(self) -> PassCost:
+        """
+        The pass's analytical cost, counted when first read: a device that models latency reads it before the pass, a
+        measuring one never does, and the evaluation's step then reads it after the timed call
+        (:meth:`sb3_modec.evaluation.steps.EpisodeSteps.step`), so the count does not run right before the clock.
+        """
+        return self.policy.pass_cost(self.mask)
 
     def __call__(self) -> th.Tensor:
         with th.no_grad():

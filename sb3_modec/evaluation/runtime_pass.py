@@ -172,12 +172,6 @@ class RuntimePass(PolicyPass):
         self.mask = th.as_tensor(mask, dtype=th.float32)
         self.k = int(np.count_nonzero(mask))
 
-    @functools.cached_property
-    def cost(self) -> PassCost:  # type: ignore[override]
-        """The pass's analytical cost, counted when first read: by the evaluation's step, after the timed call (a host
-        device does not read it, see :meth:`sb3_modec.evaluation.steps.EpisodeSteps.step`)."""
-        return self.policy.pass_cost(self.mask)
-
     def prepare_session(self) -> int:
         """Build the session of this pass's mask if it has none (and its pattern a template); return how many were built."""
         return self.runtime.prepare([self._mask], skip_missing=True)
@@ -267,7 +261,7 @@ class BaselineRuntimePass:
 
     @functools.cached_property
     def cost(self) -> PassCost:
-        """The pass's analytical cost, counted when first read: after the timed call, as :attr:`RuntimePass.cost`."""
+        """The pass's analytical cost, counted when first read, as :attr:`~sb3_modec.evaluation.methods.PolicyPass.cost`."""
         return self.policy.pass_cost(self.configuration)
 
     def prepare_session(self) -> int:

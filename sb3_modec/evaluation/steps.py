@@ -168,19 +168,20 @@ class EpisodeSteps:
         :param step: The step's pass
         :param runtime: The deployment runtime it runs on (``None``: not on a runtime)
         """
+        cost = cast(PassCost, _CostWhenRead(step))
         if runtime is None:
-            return self.device.latency_ms(step.cost, step), None, False
+            return self.device.latency_ms(cost, step), None, False
         misses, late = runtime.misses, runtime.late_bindings
-        latency = self.device.latency_ms(cast(PassCost, _CostWhenRead(step)), step)
+        latency = self.device.latency_ms(cost, step)
         return latency, runtime.misses > misses, runtime.late_bindings > late
 
 
 class _CostWhenRead:
     """
-    A runtime pass's :class:`PassCost` for the device, counted only if the device reads it: a measuring device does
-    not, so the count (``RuntimePass.cost``: a few hundred small torch ops and Python calls) runs after the timed call.
-    Run right before it, that count slowed the compiled backend's pass and thickened its tail
-    (``benchmarks/pre_call_work.py``); a deployed controller never counts it.
+    A pass's :class:`PassCost` for the device, counted only if the device reads it (the passes' ``cost`` is counted
+    when first read): a modelling device reads it, a measuring one does not, so there the count (a few hundred small
+    torch ops and Python calls) runs after the timed call. Run right before it, that count slowed the compiled
+    backend's pass and thickened its tail (``benchmarks/pre_call_work.py``); a deployed controller never counts it.
     """
 
     def __init__(self, step: Any) -> None:
