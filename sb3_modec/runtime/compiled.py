@@ -61,7 +61,7 @@ class CompiledRuntime(MoDeCStepRuntime):
         self._table = kernels.weight_table(weights, self.num_layers, self.num_modules, prefixes)
         low, high = (self._flat[offset // 4 : offset // 4 + shape[0]] for offset, shape in (weights["low"], weights["high"]))
         width = int(weights["mod0.w"][1][1])
-        dims = np.zeros(10, np.int64)
+        dims = np.zeros(kernels.NUM_DIMS, np.int64)
         dims[[kernels.LAYERS, kernels.MODULES, kernels.WIDTH, kernels.ROUTING]] = (
             self.num_layers,
             self.num_modules,

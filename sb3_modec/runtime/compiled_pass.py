@@ -23,6 +23,7 @@ import numpy as np
 
 #: ``dims`` entries (an int64 array handed to every kernel)
 LAYERS, MODULES, WIDTH, ROUTING, OBSERVATION, TASKS, ACTIONS, SELECTOR_LAYERS, ITERATIVE_LAYERS, UNIT_BOUNDS = range(10)
+NUM_DIMS = 10
 #: Fixed entries of the weight table, then per routing head (weights, bias), per condition, per module, per selector
 #: layer (pi_ms, then pi_ims)
 ENC_W, ENC_B, TASK_W, RH_W, RH_B, MU_W, MU_B, LOW, HIGH = range(9)
