@@ -1,7 +1,7 @@
 """Batch-1 latency of MoDeC's actor for every module budget K: the deployment runtime, the eager torch pass and the
 floor (the selected modules' matmuls alone), beside the FLOPs; and the deployed pass with pi_ms against the full net.
 
-Usage: python benchmarks/latency_vs_k.py [--widths 64 256 1024] [--rounds 200] [--masks-per-k 4]
+Usage: python benchmarks/latency_vs_k.py [--widths 64 256 1024] [--rounds 20] [--masks-per-k 24]
 Writes docs/results/latency_vs_k.md (tables, the issue's targets met or missed, the command, what ran beside it).
 
 Every timed call is one batch-1 pass. In every round each column runs all its (K, mask) calls one after the other,
@@ -373,8 +373,14 @@ def section(width: int, result: dict) -> tuple[list[str], dict[str, dict[str, bo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--widths", type=int, nargs="+", default=[64, 256, 1024])
-    parser.add_argument("--rounds", type=int, default=200, help="timed rounds (each: every K, every mask, every column)")
-    parser.add_argument("--masks-per-k", type=int, default=4, help="random masks drawn per K (repeats are dropped)")
+    parser.add_argument("--rounds", type=int, default=20, help="timed rounds (each: every K, every mask, every column)")
+    parser.add_argument(
+        "--masks-per-k",
+        type=int,
+        default=24,
+        help="random masks drawn per K (repeats are dropped); at width 64 a draw of 8 made K = 3 costlier than K = 4 "
+        "(docs/results/latency_vs_k_24_masks.md)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()

@@ -47,6 +47,8 @@ from sb3_modec.modec import MoDeC
 
 TOY_ENV = "sb3_modec/ToyReach-v0"
 DEFAULT_DEVICES = "orin,xavier_nx,nano,host:onnx"
+#: The simulated boards of the demo's table (its host rows: :func:`demo_devices`)
+DEMO_BOARDS = "orin,xavier_nx,nano"
 
 
 def parse_models(specs: Sequence[str], selectors: Sequence[str] = tuple(METHOD_SUFFIXES)) -> list[EvaluationMethod]:
@@ -109,6 +111,35 @@ def parse_selectors(text: str) -> list[str]:
     return selectors
 
 
+def demo_devices() -> tuple[str, list[str]]:
+    """
+    The demo's devices: the simulated boards, then the host's deployment runtime on each backend whose extra is
+    installed: ``host:jit`` (the compiled backend, the host's runtime: its latency follows K,
+    ``docs/results/latency_vs_k.md``) and ``host:onnx`` (the ONNX Runtime graphs a board runs with ``onnxruntime``
+    alone); with neither, the eager torch pass (``host``).
+
+    :return: the comma-separated device specs, and a line for each host runtime left out for a missing extra
+    """
+
+    def installed(*packages: str) -> bool:
+        return all(importlib.util.find_spec(package) is not None for package in packages)
+
+    hosts, missing = [], []
+    exported = installed("onnx", "onnxruntime")  # both backends load the export's folder (written and checked)
+    if exported and installed("numba", "scipy"):
+        hosts.append("host:jit")
+    else:
+        missing.append("The export and jit extras (onnx, onnxruntime, numba, scipy) are not all installed: no host:jit rows")
+    if exported:
+        hosts.append("host:onnx")
+    else:
+        missing.append("The export extra (onnx, onnxruntime) is not installed: no host:onnx rows")
+    if not hosts:
+        hosts.append("host")
+        missing.append("The host rows time the eager torch pass")
+    return ",".join([DEMO_BOARDS, *hosts]), missing
+
+
 def demo(args: argparse.Namespace) -> None:
     """Train MoDeC on the toy env with its phase schedule, then print its constrained evaluation."""
     th.set_num_threads(args.threads)
@@ -127,10 +158,9 @@ def demo(args: argparse.Namespace) -> None:
     model.learn(args.timesteps, progress_bar=args.progress)
     print(f"Trained MoDeC on {TOY_ENV} for {args.timesteps} steps in {time.perf_counter() - start:.0f} s", flush=True)
     start = time.perf_counter()
-    devices = DEFAULT_DEVICES
-    if importlib.util.find_spec("onnx") is None or importlib.util.find_spec("onnxruntime") is None:
-        devices = devices.replace("host:onnx", "host")
-        print("The export extra (onnx, onnxruntime) is not installed: the host rows time the eager torch pass", flush=True)
+    devices, missing = demo_devices()
+    for line in missing:
+        print(line, flush=True)
     results = evaluate_constrained(
         modec_methods(model.policy),
         parse_devices(devices, args.seed),

@@ -138,3 +138,21 @@ def test_host_jit_device_times_the_compiled_pass(model):
     baseline = DSNet("MultiInputPolicy", make_modec_env("sb3_modec/ToyReach-v0"), seed=0)
     with pytest.raises(ValueError, match="runs MoDeC's methods only"):
         policy_runtime(baseline.policy, backend="compiled")
+
+
+def test_the_demo_times_every_host_runtime_whose_extras_are_installed(monkeypatch):
+    """The demo's host rows: host:jit and host:onnx with every extra; a missing extra drops its rows and says so."""
+    import importlib.util
+
+    from sb3_modec import cli
+
+    assert cli.demo_devices() == ("orin,xavier_nx,nano,host:jit,host:onnx", [])
+    find_spec = importlib.util.find_spec
+    for hidden, hosts in (("numba", "host:onnx"), ("onnxruntime", "host")):
+        monkeypatch.setattr(
+            importlib.util, "find_spec", lambda name, hidden=hidden: None if name == hidden else find_spec(name)
+        )
+        devices, missing = cli.demo_devices()
+        assert devices == f"orin,xavier_nx,nano,{hosts}"
+        assert missing and all("not" in line or "eager" in line for line in missing)
+        assert any(hidden in line for line in missing)
