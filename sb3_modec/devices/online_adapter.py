@@ -9,24 +9,28 @@ refits pi_da every ``refit_every`` steps on the last ``window`` of them.
 Refit rule. A window rarely holds every K: under a fixed budget the policy runs one or two K. So the window is read
 as a *ratio* to the calibration: each step's ``latency / m_K`` (``m_K``: the calibration's median latency of its K,
 :attr:`DeviceAdapter.reference_ms`), which every K shares under the multiplicative jitter model of
-:mod:`sb3_modec.devices.calibration`. The new spread factor is::
+:mod:`sb3_modec.devices.calibration`. A refit moves the calibration's targets ``c_K`` only on evidence (at
+``evidence``, 0.99 by default) that the device changed, because a window of 50-100 steps estimates a level and a tail
+with a noise of its own, and a refit that followed that noise up made a budget at K = 1's target infeasible in about
+half of a quiet device's steps (``docs/results/host_constrained.md``):
 
-    a = max(median(window ratios), quantile(window ratios, q) / s)
+- the **level** ``a``: the device's current speed against the calibration. ``a`` is the lower confidence bound of the
+  window ratios' median where that bound is above 1 (the device got slower, by at least ``a``), its upper bound where
+  that is below 1 (faster, by at most ``a``), else 1. The bounds are order statistics, distribution-free
+  (:func:`~sb3_modec.devices.calibration.quantile_bound_rank`);
+- the **tail**: the targets at level ``a`` should be overrun in at most ``1 - q`` of the steps (``q``: ``quantile``).
+  Where the window holds more overruns than ``Binomial(n, 1 - q)`` gives at that evidence, the tail grew (a slowdown's
+  first slow steps do that within one refit, long before they move the median), and the new scale is
+  ``max(a, quantile(latency / c_K, q))``: the window's own tail against each K's calibrated target. (Against the
+  pooled spread ``s`` instead, K = 1, whose own target has more headroom than ``s``, read as a slowdown.)
 
-- the first term is the device's current *level*: how much slower than at calibration a typical step is now. The
-  tail shape stays the calibration's (estimated on many more samples than a window holds): the blend with the
-  calibration samples;
-- the second term compares the window's own tail with the calibration's multiplicative spread ``s``: it reacts to
-  a slowdown within one refit (a window's quantile rises with its first slow steps) and to a tail that grew heavier
-  than at calibration.
-
-The calibration targets ``c_K = s * m_K`` (:mod:`sb3_modec.devices.calibration`) become ``a * c_K``: the calibration
-curve scaled by ``a``, which covers the K the window lacks.
+The calibration targets ``c_K`` become ``scale * c_K``: the calibration curve scaled, which covers the K the window
+lacks.
 
 Under the calibration's *additive* model (``c_K = m_K + d``: a shared core, whose tail is a scheduling delay rather
-than a longer pass) the level scales the passes and not the delay: the targets become ``level * m_K + d'`` with
-``d' = max(d, quantile(window latency - level * m_K, q))``; the delay bound only grows, a window being too short to
-show that the tail got lighter.
+than a longer pass) the level scales the passes and not the delay: the targets become ``a * m_K + d'``, with
+``d' = max(d, quantile(window latency - a * m_K, q))`` where the overruns are evidence of a heavier tail and
+``d' = d`` otherwise; the delay bound only grows, a window being too short to show that the tail got lighter.
 
 Refitting eq. 13 on the mapped targets is exact in closed form: pi_da normalises its input by the targets' range, so
 mapping every target by ``c -> a * c + b`` gives the same parameters and ``pi_da'(c) = pi_da((c - b) / a)`` (and
@@ -43,10 +47,13 @@ from typing import Optional
 import numpy as np
 
 from sb3_modec.devices.adapter import DeviceAdapter
+from sb3_modec.devices.calibration import quantile_bound_rank
 
 DEFAULT_WINDOW = 100
 DEFAULT_REFIT_EVERY = 10
 DEFAULT_ONLINE_QUANTILE = 0.99
+#: Confidence a refit needs that the device's level or tail changed before it moves the targets (module docstring)
+DEFAULT_EVIDENCE = 0.99
 
 
 class OnlineDeviceAdapter(DeviceAdapter):
@@ -57,8 +64,10 @@ class OnlineDeviceAdapter(DeviceAdapter):
         :func:`~sb3_modec.devices.calibration.fit_percentile_adapter`); it is copied, not modified
     :param window: Number of most recent steps a refit reads
     :param refit_every: Refit after every this many observed steps
-    :param quantile: Quantile of the window's ratios that bounds its tail
+    :param quantile: The targets' quantile: a refit tests the window for more overruns than ``1 - quantile`` of its
+        steps, and then bounds its tail by this quantile of its ratios
     :param min_samples: Fewest observed steps before the first refit (default: ``refit_every``, at most ``window``)
+    :param evidence: Confidence, in (0, 1), that the device's level or tail changed before a refit moves the targets
     """
 
     def __init__(
@@ -68,6 +77,7 @@ class OnlineDeviceAdapter(DeviceAdapter):
         refit_every: int = DEFAULT_REFIT_EVERY,
         quantile: float = DEFAULT_ONLINE_QUANTILE,
         min_samples: Optional[int] = None,
+        evidence: float = DEFAULT_EVIDENCE,
     ) -> None:
         if not adapter.is_fitted or adapter.reference_ms is None or adapter.spread is None:
             raise ValueError(
@@ -75,6 +85,8 @@ class OnlineDeviceAdapter(DeviceAdapter):
                 "(fit it with sb3_modec.devices.calibration.fit_percentile_adapter or calibrate_method)"
             )
         min_samples = self.check_settings(window, refit_every, quantile, min_samples)
+        if not 0 < evidence < 1:
+            raise ValueError(f"evidence must be in (0, 1), got {evidence}")
         super().__init__(penalty=adapter.penalty, num_segments=adapter.num_segments, device_name=adapter.device_name)
         self.num_modules = adapter.num_modules
         self._bias, self._slopes = adapter._bias, adapter._slopes.copy()
@@ -88,6 +100,7 @@ class OnlineDeviceAdapter(DeviceAdapter):
         self.refit_every = refit_every
         self.quantile = quantile
         self.min_samples = min_samples
+        self.evidence = evidence
         self.noise_model = adapter.noise_model or "multiplicative"
         self.excess_ms = adapter.excess_ms
         if self.noise_model == "additive" and self.excess_ms is None:
@@ -165,16 +178,31 @@ class OnlineDeviceAdapter(DeviceAdapter):
         if not self._window:
             return
         assert self.reference_ms is not None and self.spread is not None
-        medians = np.array([self.reference_ms[k] for k, _ in self._window])
+        ks = [k for k, _ in self._window]
+        medians = np.array([self.reference_ms[k] for k in ks])
+        targets = np.array([self.targets_ms[k] if self.targets_ms else self.spread * self.reference_ms[k] for k in ks])
         latencies = np.array([latency for _, latency in self._window])
-        level = float(np.median(latencies / medians))
-        if self.noise_model == "additive":
-            assert self.excess_ms is not None
-            excess = max(self.excess_ms, float(np.quantile(latencies - level * medians, self.quantile)))
-            self.set_scale(level, excess - level * self.excess_ms)  # level * (c_K - d) + d' = level * m_K + d'
+        level = self._level(np.sort(latencies / medians))
+        delay = self.excess_ms if self.noise_model == "additive" else None  # the additive model's delay bound d (ms)
+        shift = 0.0 if delay is None else (1.0 - level) * delay  # the level scales the passes, not the delay
+        overruns = int(np.count_nonzero(latencies > level * targets + shift))
+        rank = quantile_bound_rank(len(latencies), 1.0 - self.quantile, self.evidence)
+        if rank is None or overruns < rank:  # no more overruns than the targets' rate allows: the tail is as calibrated
+            self.set_scale(level, shift)
+        elif delay is not None:
+            excess = max(delay, float(np.quantile(latencies - level * medians, self.quantile)))
+            self.set_scale(level, excess - level * delay)  # level * (c_K - d) + d'
         else:
-            self.set_scale(max(level, float(np.quantile(latencies / medians, self.quantile)) / self.spread))
+            self.set_scale(max(level, float(np.quantile(latencies / targets, self.quantile))))
         self.refits += 1
+
+    def _level(self, ratios: np.ndarray) -> float:
+        """The level ``a`` of the module docstring from the window's sorted ``latency / m_K`` ratios."""
+        rank = quantile_bound_rank(len(ratios), 0.5, self.evidence)  # the median's upper bound; n + 1 - rank: lower
+        if rank is None:
+            return 1.0
+        low, high = float(ratios[len(ratios) - rank]), float(ratios[rank - 1])
+        return low if low > 1.0 else high if high < 1.0 else 1.0
 
     def reset(self) -> None:
         """Forget the observed steps and return to the calibration (e.g. on another device or after a restart)."""
