@@ -78,19 +78,34 @@ def test_online_adapter_absorbs_a_slowdown(calibrated):
     assert online.predict_k(BUDGET) < calibrated.predict_k(BUDGET)  # and runs fewer modules for it
 
 
+class NoisyRefit(OnlineDeviceAdapter):
+    """A refit that follows its window's noise: the median ratio as the level, and (at a tiny evidence) any overrun
+    as a grown tail, as every refit did before the evidence rule."""
+
+    def _level(self, ratios: np.ndarray) -> float:
+        return float(np.median(ratios))
+
+
 def test_online_adapter_keeps_a_quiet_devices_targets(calibrated):
     """
-    On the device as calibrated, refits keep the calibration's targets: a budget at K = 1's target stays feasible.
-    (When every refit followed the window's median and tail, that budget was infeasible in 57.5% of these steps.)
+    On the device as calibrated, refits keep the calibration's targets: a budget at K = 1's target stays feasible,
+    where a refit that follows its window's noise makes it infeasible in a large share of the steps (same device,
+    same seed).
     """
     budget = calibrated.min_budget_ms
-    online, device = OnlineDeviceAdapter(calibrated, window=100, refit_every=10), SlowdownDevice(seed=3)
-    infeasible = []
-    for _ in range(2000):
-        infeasible.append(bool(online.below_minimum(budget)))
-        k = online.predict_k(budget, on_infeasible="min_k")
-        online.observe(k, device.latency_ms(factory(k)[0], lambda: None))
-    assert online.refits == 200 and np.mean(infeasible) <= 0.02
+    rates = {}
+    for name, online in (
+        ("evidence", OnlineDeviceAdapter(calibrated, window=100, refit_every=10)),
+        ("noisy", NoisyRefit(calibrated, window=100, refit_every=10, evidence=1e-6)),
+    ):
+        device, infeasible = SlowdownDevice(seed=3), []
+        for _ in range(2000):
+            infeasible.append(bool(online.below_minimum(budget)))
+            k = online.predict_k(budget, on_infeasible="min_k")
+            online.observe(k, device.latency_ms(factory(k)[0], lambda: None))
+        assert online.refits == 200
+        rates[name] = np.mean(infeasible)
+    assert rates["evidence"] <= 0.02 and rates["noisy"] >= 0.2, rates
 
 
 def test_online_adapter_scales_the_k_it_has_not_seen(calibrated):

@@ -316,8 +316,8 @@ def test_latency_falls_with_k_and_no_first_call_stall(tmp_path, monkeypatch):
     no session may be constructed and no mask bound (counted), and the first call of a mask is compared with the
     steady calls that also follow another mask's call (a call repeated on one mask is cache-hot and up to ~4x faster)
     in the rounds right after them. The bound is 5x: a first call finds the mask's weights out of the caches since
-    ``prepare`` (measured at 3.04x the steady calls once, on a slow stretch of the VM), where a session's build or
-    first run costs milliseconds.
+    ``prepare`` (a bound of 3x failed once in CI, on a slow stretch of the VM), where a session's build or first run
+    costs milliseconds.
     """
     model = tiny_model(module_width=256)
     export_runtime(model.policy, tmp_path / "wide", num_states=1, check=0)

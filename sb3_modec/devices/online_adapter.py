@@ -11,8 +11,8 @@ as a *ratio* to the calibration: each step's ``latency / m_K`` (``m_K``: the cal
 :attr:`DeviceAdapter.reference_ms`), which every K shares under the multiplicative jitter model of
 :mod:`sb3_modec.devices.calibration`. A refit moves the calibration's targets ``c_K`` only on evidence (at
 ``evidence``, 0.99 by default) that the device changed, because a window of 50-100 steps estimates a level and a tail
-with a noise of its own, and a refit that followed that noise up made a budget at K = 1's target infeasible in about
-half of a quiet device's steps (``docs/results/host_constrained.md``):
+with a noise of its own, and a refit that followed that noise up made a budget at K = 1's target infeasible on a
+quiet device (``docs/results/host_constrained.md``):
 
 - the **level** ``a``: the device's current speed against the calibration. ``a`` is the lower confidence bound of the
   window ratios' median where that bound is above 1 (the device got slower, by at least ``a``), its upper bound where
