@@ -10,7 +10,6 @@ snapshot of the weights at the first use, so an evaluation must not train the po
 
 from __future__ import annotations
 
-import functools
 import tempfile
 import weakref
 from collections.abc import Sequence
@@ -20,9 +19,8 @@ import numpy as np
 import torch as th
 
 from sb3_modec.baselines.budgeted import BudgetedPolicy
-from sb3_modec.devices import PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
-from sb3_modec.evaluation.baseline_methods import BaselinePolicy, step_k
+from sb3_modec.evaluation.baseline_methods import BaselinePass, BaselinePolicy, step_k
 from sb3_modec.evaluation.methods import PolicyPass, with_budget_k
 from sb3_modec.modec.policies import MoDeCPolicy
 
@@ -219,7 +217,7 @@ def prepare_baseline_runtime(
     return runtime
 
 
-class BaselineRuntimePass:
+class BaselineRuntimePass(BaselinePass):
     """
     One batch-1 pass of a baseline on its deployment runtime: its :class:`PassCost` and a closure running it.
 
@@ -248,6 +246,8 @@ class BaselineRuntimePass:
         adapter: Optional[DeviceAdapter] = None,
         on_infeasible: str = "raise",
     ) -> None:
+        # Not BaselinePass.__init__: its configuration comes from the torch policy, right before the timed call; the
+        # runtime's own choice network picks it here (the same configuration, tested). The cost is BaselinePass's.
         self.policy, self.runtime = policy, runtime
         #: The module budget K the method is given for this step
         self.k = step_k(observation, adapter, on_infeasible)
@@ -259,11 +259,6 @@ class BaselineRuntimePass:
             self.configuration = th.as_tensor(runtime.choose(self._observation, self._task), dtype=th.float32)
         self._env_action: Optional[np.ndarray] = None
 
-    @functools.cached_property
-    def cost(self) -> PassCost:
-        """The pass's analytical cost, counted when first read, as :attr:`~sb3_modec.evaluation.methods.PolicyPass.cost`."""
-        return self.policy.pass_cost(self.configuration)
-
     def prepare_session(self) -> int:
         """
         Build the sessions this observation's configuration needs if it has none (D2NN's masks, DRNet's paths; DS-Net's
@@ -274,7 +269,7 @@ class BaselineRuntimePass:
         return self.runtime.prepare_state(self._observation[0], self._task[0])
 
     @property
-    def action(self) -> Optional[th.Tensor]:
+    def action(self) -> Optional[th.Tensor]:  # type: ignore[override]
         """The last call's action in the policy's [-1, 1] scale, as the eager pass's (converted outside the timing)."""
         if self._env_action is None:
             return None
