@@ -218,27 +218,39 @@ def test_budgets_derived_over_every_adaptive_method(one_model_baselines):
         )
 
 
-@pytest.mark.parametrize("name", ["DS-Net", "RL-AA"])
-def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baselines, name):
-    """host:onnx times the baseline's runtime pass (gate and chosen configuration), with the eager pass's choice,
-    cost and action; its calibration and cells run as on any device (no time is asserted: the machine is shared)."""
+def runtime_device(spec: str) -> Device:
+    """host:onnx or host:jit, skipped where its extras are not installed."""
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
     pytest.importorskip("onnx", reason="needs the [export] extra")
+    if spec == "host:jit":
+        pytest.importorskip("numba", reason="needs the [jit] extra")
+        pytest.importorskip("scipy", reason="needs the [jit] extra")
+    return load_device(spec)
+
+
+@pytest.mark.parametrize("spec", ["host:onnx", "host:jit"])
+@pytest.mark.parametrize("name", ["DS-Net", "RL-AA"])
+def test_one_model_baseline_evaluates_on_the_deployment_runtime(one_model_baselines, name, spec):
+    """host:onnx and host:jit time the baseline's runtime pass (gate and chosen configuration) on their backend, with
+    the eager pass's choice, cost and action; its calibration and cells run as on any device (no time is asserted:
+    the machine is shared)."""
+    device = runtime_device(spec)
     from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass
 
     policy = one_model_baselines[name].policy
-    method, device = BaselineMethod(name, policy), load_device("host:onnx")
+    method = BaselineMethod(name, policy)
     observation = env().reset(seed=0)[0]
     with method.using():
         for k in (1, 8, 16):
             budgeted = {**observation, "budget": np.array([k, 0.0], dtype=np.float32)}
             step, eager = method.step_pass(budgeted, device), method.step_pass(budgeted)
             assert isinstance(step, BaselineRuntimePass) and step.configuration == eager.configuration
+            assert type(step.runtime).__name__.startswith("Compiled") == (spec == "host:jit")  # the device's backend
             assert step.cost == eager.cost and device.latency_ms(step.cost, step) > 0
             eager()
             np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)
     results = evaluate_constrained([method], [device], ENV_ID, n_episodes=1, num_budgets=2, calibration_seconds=0, **SMALL)
-    assert {cell.device for cell in results.cells} == {"host-onnx"}
+    assert {cell.device for cell in results.cells} == {device.name}
     assert all(cell.steps > 0 and cell.mean_flops > 0 for cell in results.cells)
     assert all(sorted({k for k, _ in c.samples}) == list(range(1, 17)) for c in results.calibrations)
 
@@ -271,21 +283,22 @@ def drnet_dir(tmp_path_factory):
     return folder
 
 
+@pytest.mark.parametrize("spec", ["host:onnx", "host:jit"])
 @pytest.mark.parametrize("name", ["D2NN", "DRNet"])
-def test_per_condition_directory_evaluates_on_the_deployment_runtime(name, d2nn_dir, drnet_dir, one_model_baselines):
-    """A per-condition method's models on host:onnx: each calibrated on its runtime's passes (with the eager pass's
-    choice, cost and action), each cell run or reported as no model (no time is asserted: the machine is shared)."""
-    pytest.importorskip("onnxruntime", reason="needs the [export] extra")
-    pytest.importorskip("onnx", reason="needs the [export] extra")
+def test_per_condition_directory_evaluates_on_the_deployment_runtime(name, spec, d2nn_dir, drnet_dir, one_model_baselines):
+    """A per-condition method's models on host:onnx and host:jit: each calibrated on its runtime's passes (with the
+    eager pass's choice, cost and action), each cell run or reported as no model (no time is asserted: the machine is
+    shared)."""
+    device = runtime_device(spec)
     from sb3_modec.evaluation.runtime_pass import BaselineRuntimePass
 
     (method,) = load_methods(name, str(d2nn_dir if name == "D2NN" else drnet_dir))
-    device = load_device("host:onnx")
     observation = env().reset(seed=0)[0]
     for target in method.models:
         with method.condition(target):
             step, eager = method.step_pass(observation, device), method.step_pass(observation)
             assert isinstance(step, BaselineRuntimePass) and th.equal(step.configuration, eager.configuration)
+            assert type(step.runtime).__name__.startswith("Compiled") == (spec == "host:jit")  # the device's backend
             assert step.cost == eager.cost
             step(), eager()
             np.testing.assert_allclose(step.action.numpy(), eager.action.numpy(), atol=1e-5)

@@ -107,10 +107,9 @@ def test_compiled_latency_follows_k(tmp_path):
 
 
 def test_host_jit_device_times_the_compiled_pass(model):
-    """host:jit gives MoDeC's methods the compiled backend's pass (the full net's too), with the eager pass's actions,
-    and refuses a baseline rather than time it on another kind of runtime."""
+    """host:jit gives MoDeC's methods the compiled backend's pass (the full net's too), with the eager pass's actions
+    (the baselines': tests/test_compiled_baselines.py)."""
     from sb3_modec import make_modec_env
-    from sb3_modec.baselines.dsnet import DSNet
     from sb3_modec.devices import load_device
     from sb3_modec.evaluation.methods import Method, PolicyPass, calibrate_method, make_pass, using_method
     from sb3_modec.evaluation.runtime_pass import RuntimePass, policy_runtime
@@ -135,9 +134,8 @@ def test_host_jit_device_times_the_compiled_pass(model):
         Method("MoDeC", model.policy, "ms"), device, make_modec_env("sb3_modec/ToyReach-v0"), samples_per_k=1, min_seconds=0
     )
     assert calibration.device == "host-jit" and [k for k, _ in calibration.samples] == list(range(1, 17))
-    baseline = DSNet("MultiInputPolicy", make_modec_env("sb3_modec/ToyReach-v0"), seed=0)
-    with pytest.raises(ValueError, match="runs MoDeC's methods only"):
-        policy_runtime(baseline.policy, backend="compiled")
+    with pytest.raises(ValueError, match="backend must be 'onnx' or 'compiled'"):
+        policy_runtime(model.policy, backend="tvm")
 
 
 def test_the_demo_times_every_host_runtime_whose_extras_are_installed(monkeypatch):

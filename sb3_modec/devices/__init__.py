@@ -41,7 +41,7 @@ def load_device(spec: str, seed: int = 0) -> Device:
 
     - ``"host"`` (or ``"host:cuda"``, ``"host:cuda:1"``): time the real eager pass on this machine;
     - ``"host:onnx"`` (or ``"host:onnx:2"`` for 2 intra-op threads): time the deployment runtime's pass on this machine;
-    - ``"host:jit"``: time the deployment runtime's compiled backend (numba) on this machine, MoDeC's methods only;
+    - ``"host:jit"``: time the deployment runtime's compiled backend (numba) on this machine, every method;
     - the name of a packaged profile (see :func:`available_profiles`, e.g. ``"orin"``): simulated device;
     - a path to a YAML profile (``"path/to/my_board.yml"``): simulated device from a user's profile;
     - ``"profiled:path/to/samples.json"``: replay samples saved by

@@ -73,8 +73,8 @@ class HostDevice(Device):
         return statistics.median(timings)
 
 
-#: The deployment runtime's backends a :class:`RuntimeHostDevice` can time: ONNX Runtime (every method), or the
-#: compiled backend (numba; MoDeC's methods only, :class:`sb3_modec.runtime.compiled.CompiledRuntime`)
+#: The deployment runtime's backends a :class:`RuntimeHostDevice` can time, each for every method: ONNX Runtime, or
+#: the compiled backend (numba, :mod:`sb3_modec.runtime.compiled` and :mod:`sb3_modec.runtime.compiled_baselines`)
 RUNTIME_BACKENDS = ("onnx", "compiled")
 
 
@@ -86,8 +86,8 @@ class RuntimeHostDevice(HostDevice):
     passes built for a device whose :attr:`runs_runtime` is true (``sb3_modec.evaluation.methods.make_pass`` for
     MoDeC, ``sb3_modec.evaluation.baseline_methods.make_baseline_pass`` for the baselines) run the exported policy on
     the :attr:`backend` runtime, the full net's column included: ONNX Runtime with :attr:`threads` intra-op threads
-    (``host:onnx``), or the compiled backend (``host:jit``, MoDeC's methods only: the baselines have no compiled
-    runtime, and the evaluation raises a ``ValueError`` rather than time them on another kind of runtime).
+    (``host:onnx``), or the compiled backend (``host:jit``). Every method, MoDeC and the four baselines, has a runtime
+    on both, so a comparison on either device times every method on the same kind of runtime.
 
     :param threads: ONNX Runtime intra-op threads of the runtime the evaluation builds for this device
     :param repeats: run the pass this many times per :meth:`latency_ms` call and return the median

@@ -56,24 +56,20 @@ def runtime_settings(device: object) -> dict[str, object]:
     return {"threads": getattr(device, "threads", 1), "backend": getattr(device, "backend", "onnx")}
 
 
-def check_backend(policy: Union[MoDeCPolicy, BaselinePolicy], backend: str) -> None:
-    """A ``ValueError`` for a backend the policy has no runtime on: the compiled one runs MoDeC's methods only."""
+def check_backend(backend: str) -> None:
+    """A ``ValueError`` for a backend other than ONNX Runtime (``"onnx"``) and the compiled one (``"compiled"``)."""
     if backend not in ("onnx", "compiled"):
         raise ValueError(f"backend must be 'onnx' or 'compiled', got {backend!r}")
-    if backend == "compiled" and not isinstance(policy, MoDeCPolicy):
-        raise ValueError(
-            f"the compiled backend (host:jit) runs MoDeC's methods only; {type(policy).__name__} has ONNX Runtime "
-            "runtimes only: time it on host:onnx"
-        )
 
 
-def compiled_runtime(folder: str):  # -> sb3_modec.runtime.compiled.CompiledRuntime
-    """MoDeC's compiled backend on an exported folder, with a ``ValueError`` naming the jit extra where it is missing."""
+def compiled_runtime(folder: str):  # -> sb3_modec.runtime.StepRuntime
+    """The compiled backend on an exported folder (any method's), with a ``ValueError`` naming the jit extra where it
+    is missing."""
     try:
-        from sb3_modec.runtime.compiled import CompiledRuntime
+        from sb3_modec.runtime.compiled_baselines import load_compiled_runtime
     except ImportError as error:
         raise ValueError(f"the host:jit device needs the jit extra (pip install 'sb3-modec[jit]'): {error}") from error
-    return CompiledRuntime(folder)
+    return load_compiled_runtime(folder)
 
 
 def policy_runtime(
@@ -91,12 +87,12 @@ def policy_runtime(
     :param states: Env observations on which the export collects the masks pi_ms (or D2NN's control nodes) pick, as
         a deployment exports with ``export --env`` (the calibration passes the policy's own rollouts); ``None``:
         sampled states. Only the first call of a policy exports: later ones reuse its runtime
-    :param backend: ``"onnx"`` (ONNX Runtime, every method) or ``"compiled"`` (MoDeC's compiled backend, see
-        :class:`~sb3_modec.devices.RuntimeHostDevice`)
+    :param backend: ``"onnx"`` (ONNX Runtime) or ``"compiled"`` (the compiled backend, see
+        :class:`~sb3_modec.devices.RuntimeHostDevice`); every method has both
     """
     key = (id(policy), threads, backend)
     if key not in _RUNTIMES:
-        check_backend(policy, backend)
+        check_backend(backend)
         try:
             from sb3_modec.runtime import load_runtime
             from sb3_modec.runtime.baseline_export import export_baseline

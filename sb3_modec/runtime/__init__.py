@@ -8,12 +8,14 @@ only the selected modules), :class:`BudgetedRuntime` (DS-Net, RL-AA: the gate, t
 :class:`D2NNRuntime` (the control nodes, then only the modules they keep) or :class:`DRNetRuntime` (cell by cell,
 the gates, then only the active paths).
 Importing this package imports neither torch, gymnasium nor Stable-Baselines3, so it runs on a board with
-``pip install numpy onnxruntime`` and this package's files. :mod:`sb3_modec.runtime.compiled` (not imported here: the
-``jit`` extra, numba and scipy) runs MoDeC's export on numba-compiled functions instead of ONNX Runtime sessions.
+``pip install numpy onnxruntime`` and this package's files. :mod:`sb3_modec.runtime.compiled` and
+:mod:`~sb3_modec.runtime.compiled_baselines` (not imported here: the ``jit`` extra, numba and scipy) run the same
+folders on numba-compiled functions instead of ONNX Runtime sessions (``load_compiled_runtime``, any method).
 
 Layout: what runs on the board (numpy + onnxruntime): ``base`` (:class:`StepRuntime`, the step's buffers),
 ``sessions`` (bound, warmed sessions), ``manifest``, ``load``, ``masked_actor`` (the soft-modular actor's mask
-sessions), ``runtime`` (MoDeC), ``budgeted``, ``d2nn``, ``drnet``, and with numba ``compiled`` / ``compiled_pass``;
+sessions), ``runtime`` (MoDeC), ``budgeted``, ``d2nn``, ``drnet``, and with numba ``compiled`` / ``compiled_pass``
+(MoDeC) and ``compiled_baselines`` / ``compiled_baseline_pass``;
 what writes the folders (onnx; the ``export`` modules also torch): ``graphs`` (MoDeC's and D2NN's actor),
 ``baseline_graphs``, ``drnet_graphs``, ``export``, ``baseline_export``.
 """

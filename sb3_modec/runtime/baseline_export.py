@@ -4,10 +4,13 @@ Export a baseline's policy for its deployment runtime (:func:`sb3_modec.runtime.
 What each method's folder holds (beside ``manifest.json``, whose ``method`` names the runtime that loads it):
 
 * DS-Net, RL-AA (:class:`~sb3_modec.runtime.budgeted.BudgetedRuntime`): ``gate.onnx`` and one
-  ``configuration_<i>.onnx`` per configuration (a DS-Net width, an RL-AA actor);
+  ``configuration_<i>.onnx`` per configuration (a DS-Net width, an RL-AA actor), and ``weights.bin`` with the
+  gate's and every configuration's layers and the action bounds, which the compiled backend reads
+  (:mod:`sb3_modec.runtime.compiled_baselines`; the graphs embed their own copies);
 * D2NN (:class:`~sb3_modec.runtime.d2nn.D2NNRuntime`): ``control_nodes.onnx`` and MoDeC's actor part (weights,
   count-pattern templates, generic graph: :func:`~sb3_modec.runtime.export.write_masked_actor`), with the masks
-  the control nodes pick on the export's states listed for sessions at load;
+  the control nodes pick on the export's states listed for sessions at load; the weights file also holds the
+  control nodes' layers, for the compiled backend;
 * DRNet (:class:`~sb3_modec.runtime.drnet.DRNetRuntime`): ``weights.bin``, ``stem.onnx``, the generic cells and
   one cell template per used-edge pattern seen on the export's states (:mod:`sb3_modec.runtime.drnet_graphs`).
 
@@ -35,8 +38,8 @@ from sb3_modec.baselines.dsnet.policies import DSNetPolicy
 from sb3_modec.baselines.rlaa.policies import RLAAPolicy
 from sb3_modec.runtime.base import StepRuntime
 from sb3_modec.runtime.baseline_graphs import gate_graph, logits_graph, mlp_actor_graph
-from sb3_modec.runtime.budgeted import GATE_FILE, configuration_file
-from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE
+from sb3_modec.runtime.budgeted import GATE_FILE, GATE_PREFIX, configuration_file, configuration_prefix
+from sb3_modec.runtime.d2nn import CONTROL_NODES_FILE, CONTROL_NODES_PREFIX
 from sb3_modec.runtime.drnet import STEM_FILE, used_edges
 from sb3_modec.runtime.drnet_graphs import cell_file, cell_graph, pattern_key, stem_graph
 from sb3_modec.runtime.export import (
@@ -115,19 +118,43 @@ def configuration_layers(policy: BudgetedPolicy, index: int) -> list[tuple[np.nd
     return [(np.ascontiguousarray(weight, np.float32), np.ascontiguousarray(bias, np.float32)) for weight, bias in layers]
 
 
+def layer_arrays(prefix: str, layers: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    """An MLP's layers as named arrays of a weights file: ``<prefix>0.w``, ``<prefix>0.b``, ``<prefix>1.w`` ..."""
+    arrays = {}
+    for index, (weight, bias) in enumerate(layers):
+        arrays[f"{prefix}{index}.w"], arrays[f"{prefix}{index}.b"] = weight, bias
+    return arrays
+
+
 def export_budgeted(policy: BudgetedPolicy, folder: Path) -> int:
     """Write a DS-Net or RL-AA folder (see the module docstring); return the number of graphs."""
     dims = _dims(policy)
     low, high = policy.action_space.low, policy.action_space.high  # type: ignore[union-attr]
     feasible = policy.gate.feasible.cpu().numpy()
     observation_dim, num_tasks = int(dims["observation_dim"]), int(dims["num_tasks"])  # type: ignore[call-overload]
-    save_checked(gate_graph(mlp_arrays(policy.gate.net), observation_dim, num_tasks, feasible), str(folder / GATE_FILE))
+    gate_layers = mlp_arrays(policy.gate.net)
+    save_checked(gate_graph(gate_layers, observation_dim, num_tasks, feasible), str(folder / GATE_FILE))
+    arrays = {"low": np.asarray(low, np.float32), "high": np.asarray(high, np.float32)}
+    arrays.update(layer_arrays(GATE_PREFIX, gate_layers))
     names = []
     for index in range(policy.num_configurations):
-        model = mlp_actor_graph(configuration_layers(policy, index), observation_dim, num_tasks, low, high)
+        layers = configuration_layers(policy, index)
+        arrays.update(layer_arrays(configuration_prefix(index), layers))
+        model = mlp_actor_graph(layers, observation_dim, num_tasks, low, high)
         names.append(configuration_file(index))
         save_checked(model, str(folder / names[-1]))
-    write_manifest(folder, dict(method=baseline_method(policy), **dims, configurations=names))
+    layout = WeightLayout(arrays)  # the compiled backend's (sb3_modec.runtime.compiled_baselines); the graphs embed theirs
+    layout.write(str(folder / WEIGHTS_FILE))
+    write_manifest(
+        folder,
+        dict(
+            method=baseline_method(policy),
+            **dims,
+            configurations=names,
+            feasible=feasible.astype(int).tolist(),
+            weights={name: [offset, list(shape)] for name, (offset, shape) in layout.entries.items()},
+        ),
+    )
     return 1 + len(names)
 
 
@@ -143,9 +170,10 @@ def export_d2nn(
     policy: D2NNPolicy, folder: Path, states: tuple[np.ndarray, np.ndarray], max_masks: int, max_templates: int
 ) -> int:
     """Write a D2NN folder (see the module docstring); return the number of graphs."""
-    layout = WeightLayout(actor_arrays(policy.actor, policy.action_space))  # type: ignore[arg-type]
-    content = write_masked_actor(policy, folder, layout, control_masks(policy, *states), max_masks, max_templates)
     layers = mlp_arrays(policy.control_nodes.net)
+    arrays = actor_arrays(policy.actor, policy.action_space)  # type: ignore[arg-type]
+    layout = WeightLayout({**arrays, **layer_arrays(CONTROL_NODES_PREFIX, layers)})  # the compiled backend reads them
+    content = write_masked_actor(policy, folder, layout, control_masks(policy, *states), max_masks, max_templates)
     save_checked(logits_graph(layers, content["observation_dim"], content["num_tasks"]), str(folder / CONTROL_NODES_FILE))
     write_manifest(folder, dict(method="d2nn", **content, num_budgets=policy.num_budgets, target_budget=policy.target_budget))
     return 2 + len(content["templates"])

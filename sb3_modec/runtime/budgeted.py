@@ -31,12 +31,20 @@ from sb3_modec.runtime.manifest import check_contents, read_manifest
 from sb3_modec.runtime.sessions import BoundSession, session_options
 
 GATE_FILE = "gate.onnx"
+#: Prefix of the gate's layers in the folder's weights file (``gate0.w`` ...), which the compiled backend reads
+#: (:mod:`sb3_modec.runtime.compiled_baselines`; the graphs embed their own weights)
+GATE_PREFIX = "gate"
 REQUIRED_KEYS = ("observation_dim", "num_tasks", "action_dim", "num_budgets", "configurations")
 
 
 def configuration_file(index: int) -> str:
     """File name of configuration ``index``'s graph."""
     return f"configuration_{int(index)}.onnx"
+
+
+def configuration_prefix(index: int) -> str:
+    """Prefix of configuration ``index``'s layers in the weights file (``configuration0.0.w`` ...)."""
+    return f"configuration{int(index)}."
 
 
 class BudgetedRuntime(StepRuntime):

@@ -35,6 +35,44 @@ from sb3_modec.runtime.masked_actor import WEIGHTS_FILE
 from sb3_modec.runtime.runtime import MoDeCStepRuntime, layer_count, load_manifest
 
 
+def unit_bounds(flat: np.ndarray, table: np.ndarray, bounds: int) -> int:
+    """1 where the action bounds at table entries ``bounds`` (low) and ``bounds + 1`` (high) are [-1, 1], else 0."""
+    low, high = (flat[table[index, 0] : table[index, 0] + table[index, 2]] for index in (bounds, bounds + 1))
+    return int(bool(np.all(low == -1.0) and np.all(high == 1.0)))
+
+
+def load_soft_modular(folder: Path, manifest: dict, prefixes: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    The weights file, its table and the ``dims`` entries of a soft-modular actor's export (MoDeC's, D2NN's), with
+    the MLPs of ``prefixes`` after the modules (the first one's layers in ``SELECTOR_LAYERS``, the second's in
+    ``ITERATIVE_LAYERS``).
+
+    :return: ``(flat, table, dims)`` for :mod:`sb3_modec.runtime.compiled_pass`'s kernels
+    """
+    layers = [layer_count(manifest, prefix) for prefix in prefixes]
+    if layers[0] == 0:
+        raise ValueError(f"{folder}: the weights hold no {prefixes[0]}0.w layers: export the model again")
+    weights = manifest["weights"]
+    num_layers, num_modules = int(manifest["num_layers"]), int(manifest["num_modules"])
+    flat = np.fromfile(folder / WEIGHTS_FILE, dtype=np.float32)
+    table = kernels.weight_table(weights, num_layers, num_modules, prefixes)
+    dims = np.zeros(kernels.NUM_DIMS, np.int64)
+    dims[[kernels.LAYERS, kernels.MODULES, kernels.WIDTH, kernels.ROUTING]] = (
+        num_layers,
+        num_modules,
+        int(weights["mod0.w"][1][1]),
+        int(weights["rh.w"][1][1]),
+    )
+    dims[[kernels.OBSERVATION, kernels.TASKS, kernels.ACTIONS]] = (
+        int(manifest["observation_dim"]),
+        int(manifest["num_tasks"]),
+        int(manifest["action_dim"]),
+    )
+    dims[[kernels.SELECTOR_LAYERS, kernels.ITERATIVE_LAYERS]] = (layers[0], layers[1] if len(layers) > 1 else 0)
+    dims[kernels.UNIT_BOUNDS] = unit_bounds(flat, table, kernels.LOW)
+    return flat, table, dims
+
+
 class CompiledRuntime(MoDeCStepRuntime):
     """
     Batch-1 deployed pass of an exported MoDeC policy on numba-compiled functions: pi_ms's top-K mask (or pi_ims's
@@ -51,29 +89,11 @@ class CompiledRuntime(MoDeCStepRuntime):
         self.num_layers = int(manifest["num_layers"])
         self.num_modules = int(manifest["num_modules"])
         self.total_modules = self.num_layers * self.num_modules
-        weights = manifest["weights"]
-        selectors = layer_count(manifest, "sel")
-        if selectors == 0:
-            raise ValueError(f"{folder}: the weights hold no selector layers (sel0.w ...)")
         iterative = layer_count(manifest, "ims")
-        self._flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
         prefixes = ("sel", "ims") if iterative else ("sel",)
-        self._table = kernels.weight_table(weights, self.num_layers, self.num_modules, prefixes)
-        low, high = (self._flat[offset // 4 : offset // 4 + shape[0]] for offset, shape in (weights["low"], weights["high"]))
-        width = int(weights["mod0.w"][1][1])
-        dims = np.zeros(kernels.NUM_DIMS, np.int64)
-        dims[[kernels.LAYERS, kernels.MODULES, kernels.WIDTH, kernels.ROUTING]] = (
-            self.num_layers,
-            self.num_modules,
-            width,
-            int(weights["rh.w"][1][1]),
-        )
-        dims[[kernels.OBSERVATION, kernels.TASKS, kernels.ACTIONS]] = (self.observation_dim, self.num_tasks, self.action_dim)
-        dims[[kernels.SELECTOR_LAYERS, kernels.ITERATIVE_LAYERS]] = (selectors, iterative)
-        dims[kernels.UNIT_BOUNDS] = int(bool(np.all(low == -1.0) and np.all(high == 1.0)))
-        self._dims = dims
-        self._scratch = np.zeros(kernels.scratch_size(dims), np.float32)
-        self._selector_work = np.zeros(2 * kernels.selector_widest(self._table, dims), np.float32)
+        self._flat, self._table, self._dims = load_soft_modular(self.folder, manifest, prefixes)
+        self._scratch = np.zeros(kernels.scratch_size(self._dims), np.float32)
+        self._selector_work = np.zeros(2 * kernels.selector_widest(self._table, self._dims), np.float32)
         selector_inputs = self.observation_dim + self.num_tasks + 1
         self._ms_inputs = np.zeros((1, selector_inputs), np.float32)
         self._ims_inputs = np.zeros((1, selector_inputs + self.total_modules), np.float32)

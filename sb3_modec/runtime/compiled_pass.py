@@ -18,6 +18,8 @@ last mixing that needs it (head ``j`` needs the probabilities of heads ``0 .. j 
 
 from __future__ import annotations
 
+import functools
+
 import numba as nb
 import numpy as np
 
@@ -54,6 +56,20 @@ def selector_entry(num_layers: int, num_modules: int, layer: int) -> int:
     return module_entry(num_layers, num_modules, num_layers, 0) + 2 * layer
 
 
+def table_entry(weights: dict[str, list], name: str, index: int | None = None) -> list[int]:
+    """
+    One ``(offset, rows, cols)`` entry (in float32 elements) of a weight table: the array ``name`` of the manifest's
+    ``weights`` (name -> (byte offset, shape)), or with ``index`` the index-th slice of a stacked (M, ...) array. A
+    bias or a bound vector is one row.
+    """
+    offset, shape = weights[name]
+    offset, shape = int(offset) // 4, [int(d) for d in shape]
+    if index is not None:
+        shape = shape[1:]
+        offset += index * int(np.prod(shape))
+    return [offset, 1, shape[0]] if len(shape) == 1 else [offset, shape[0], shape[1]]
+
+
 def weight_table(weights: dict[str, list], num_layers: int, num_modules: int, prefixes: tuple[str, ...]) -> np.ndarray:
     """
     The ``(offset, rows, cols)`` entries (in float32 elements) of the arrays the kernels read, in their order.
@@ -65,14 +81,7 @@ def weight_table(weights: dict[str, list], num_layers: int, num_modules: int, pr
     :return: (entries, 3) int64; a bias or a bound vector is one row, a module its (W, W) slice of the layer's weights
     """
 
-    def entry(name: str, index: int | None = None) -> list[int]:
-        offset, shape = weights[name]
-        offset, shape = int(offset) // 4, [int(d) for d in shape]
-        if index is not None:  # the index-th (rows, cols) slice of an (M, ...) stacked array
-            shape = shape[1:]
-            offset += index * int(np.prod(shape))
-        return [offset, 1, shape[0]] if len(shape) == 1 else [offset, shape[0], shape[1]]
-
+    entry = functools.partial(table_entry, weights)
     rows = [entry(name) for name in ("enc.w", "enc.b", "task.w", "rh.w", "rh.b", "mu.w", "mu.b", "low", "high")]
     for head in range(num_layers):
         rows += [entry(f"head{head}.w"), entry(f"head{head}.b")]
@@ -82,11 +91,17 @@ def weight_table(weights: dict[str, list], num_layers: int, num_modules: int, pr
         for module in range(num_modules):
             rows += [entry(f"mod{layer}.w", module), entry(f"mod{layer}.b", module)]
     for prefix in prefixes:
-        index = 0
-        while f"{prefix}{index}.w" in weights:
-            rows += [entry(f"{prefix}{index}.w"), entry(f"{prefix}{index}.b")]
-            index += 1
+        rows += mlp_entries(weights, prefix)
     return np.asarray(rows, dtype=np.int64)
+
+
+def mlp_entries(weights: dict[str, list], prefix: str) -> list[list[int]]:
+    """The table entries of an exported MLP's layers (``<prefix>0.w``, ``<prefix>0.b``, ``<prefix>1.w`` ...), in order."""
+    rows, index = [], 0
+    while f"{prefix}{index}.w" in weights:
+        rows += [table_entry(weights, f"{prefix}{index}.w"), table_entry(weights, f"{prefix}{index}.b")]
+        index += 1
+    return rows
 
 
 def scratch_size(dims: np.ndarray) -> int:
@@ -103,23 +118,23 @@ def selector_widest(table: np.ndarray, dims: np.ndarray) -> int:
 
 
 @nb.njit(cache=True)
-def _view(flat: np.ndarray, table: np.ndarray, index: int) -> np.ndarray:
+def view(flat: np.ndarray, table: np.ndarray, index: int) -> np.ndarray:
     """Table entry ``index`` as a (rows, cols) view of the weights."""
     offset, rows, cols = table[index, 0], table[index, 1], table[index, 2]
     return flat[offset : offset + rows * cols].reshape(rows, cols)
 
 
 @nb.njit(cache=True)
-def _row(buffer: np.ndarray, start: int, size: int) -> np.ndarray:
+def row(buffer: np.ndarray, start: int, size: int) -> np.ndarray:
     """A (1, size) view of a flat buffer."""
     return buffer[start : start + size].reshape(1, size)
 
 
 @nb.njit(cache=True)
-def _linear(flat: np.ndarray, table: np.ndarray, index: int, x: np.ndarray, out: np.ndarray, relu: bool) -> None:
+def linear(flat: np.ndarray, table: np.ndarray, index: int, x: np.ndarray, out: np.ndarray, relu: bool) -> None:
     """``out = x @ W + b`` (then its ReLU) for a (1, in) row ``x``; W and b at table entries ``index``, ``index + 1``."""
-    np.dot(x, _view(flat, table, index), out)
-    bias = _view(flat, table, index + 1)
+    np.dot(x, view(flat, table, index), out)
+    bias = view(flat, table, index + 1)
     for i in range(out.shape[1]):
         value = out[0, i] + bias[0, i]
         out[0, i] = max(value, 0.0) if relu else value
@@ -157,11 +172,11 @@ def _routing_head(
     layers, m, routing = dims[LAYERS], dims[MODULES], dims[ROUTING]
     m2 = m * m
     if head > 0:
-        _linear(flat, table, condition_entry(layers, head), _row(probs, 0, head * m2), condition, False)
+        linear(flat, table, condition_entry(layers, head), row(probs, 0, head * m2), condition, False)
         for i in range(routing):
             routing_input[0, i] = max(condition[0, i] * hidden[0, i], 0.0)
     outputs = m if head == layers - 1 else m2
-    _linear(flat, table, head_entry(head), routing_input, _row(logits, head * m2, outputs), False)
+    linear(flat, table, head_entry(head), routing_input, row(logits, head * m2, outputs), False)
     if head < layers - 1:
         probs[head * m2 : (head + 1) * m2] = logits[head * m2 : (head + 1) * m2]
         for target in range(m):
@@ -229,10 +244,10 @@ def _routing_heads(
     and the hidden layer); return ``needed``."""
     for head in range(done, needed):
         if head == 0:
-            np.dot(task, _view(flat, table, TASK_W), embedding)
+            np.dot(task, view(flat, table, TASK_W), embedding)
             for i in range(embedding.shape[1]):
                 embedding[0, i] = max(encoded[0, i] * embedding[0, i], 0.0)
-            _linear(flat, table, RH_W, embedding, hidden, False)
+            linear(flat, table, RH_W, embedding, hidden, False)
             for i in range(hidden.shape[1]):
                 routing_input[0, i] = max(hidden[0, i], 0.0)
         _routing_head(flat, table, dims, head, hidden, routing_input, condition, logits, probs)
@@ -243,8 +258,16 @@ def _routing_heads(
 def _action_head(flat: np.ndarray, table: np.ndarray, unit_bounds: int, latent: np.ndarray, action: np.ndarray) -> None:
     """tanh of the Gaussian's mean on the latent, unscaled into the env's bounds (SB3's ``unscale_action``) unless they
     are [-1, 1], and clipped to them against rounding."""
-    _linear(flat, table, MU_W, latent, action, False)
-    low, high = _view(flat, table, LOW), _view(flat, table, HIGH)
+    linear(flat, table, MU_W, latent, action, False)
+    bounded_action(flat, table, LOW, unit_bounds, action)
+
+
+@nb.njit(cache=True)
+def bounded_action(flat: np.ndarray, table: np.ndarray, bounds: int, unit_bounds: int, action: np.ndarray) -> None:
+    """In place, the Gaussian's mean in ``action`` (1, actions) -> tanh, unscaled into the env's bounds (SB3's
+    ``unscale_action``; the low bounds at table entry ``bounds``, the high ones at the next) unless they are [-1, 1],
+    and clipped to them against rounding."""
+    low, high = view(flat, table, bounds), view(flat, table, bounds + 1)
     for i in range(action.shape[1]):
         value = np.tanh(action[0, i])
         if not unit_bounds:
@@ -282,21 +305,21 @@ def actor_pass(
     # work space: the sources, the modules' outputs and the routed inputs (M rows of W each, flat), then the rest
     sources, produced, routed = scratch[: m * width], scratch[m * width : 2 * m * width], scratch[2 * m * width :]
     offset = 3 * m * width
-    encoded, embedding = _row(scratch, offset, width), _row(scratch, offset + width, width)
+    encoded, embedding = row(scratch, offset, width), row(scratch, offset + width, width)
     offset += 2 * width
-    hidden, routing_input = _row(scratch, offset, routing), _row(scratch, offset + routing, routing)
-    condition = _row(scratch, offset + 2 * routing, routing)
+    hidden, routing_input = row(scratch, offset, routing), row(scratch, offset + routing, routing)
+    condition = row(scratch, offset + 2 * routing, routing)
     offset += 3 * routing
     logits = scratch[offset : offset + layers * m2]
     offset += layers * m2
     probs = scratch[offset : offset + max(layers - 1, 1) * m2]
     offset += max(layers - 1, 1) * m2
     weights = scratch[offset : offset + m]
-    state_task = _row(scratch, offset + m, states + tasks)
+    state_task = row(scratch, offset + m, states + tasks)
     state_task[0, :states] = observation[0]
     state_task[0, states:] = task[0]
 
-    _linear(flat, table, ENC_W, state_task, encoded, False)  # f(s, task)
+    linear(flat, table, ENC_W, state_task, encoded, False)  # f(s, task)
     for i in range(width):  # ReLU(f(s, task)): the single source of layer 0
         routed[i] = max(encoded[0, i], 0.0)
     heads = 0  # routing heads computed so far
@@ -329,27 +352,27 @@ def actor_pass(
         for slot in range(selected):  # only the selected modules run
             source = 0 if count == 1 else slot
             entry = module_entry(layers, m, layer, targets[slot])
-            _linear(flat, table, entry, _row(routed, source * width, width), _row(produced, slot * width, width), False)
+            linear(flat, table, entry, row(routed, source * width, width), row(produced, slot * width, width), False)
             active[slot] = targets[slot]
         sources[: selected * width] = produced[: selected * width]
         count = selected
-    _action_head(flat, table, dims[UNIT_BOUNDS], _row(routed, 0, width), action)
+    _action_head(flat, table, dims[UNIT_BOUNDS], row(routed, 0, width), action)
 
 
 @nb.njit(cache=True)
-def _mlp(flat: np.ndarray, table: np.ndarray, first: int, num_layers: int, x: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+def mlp(flat: np.ndarray, table: np.ndarray, first: int, num_layers: int, x: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """An exported MLP (ReLU between its layers) on the (1, in) row ``x``; returns its output, a view of ``scratch``."""
     half = scratch.shape[0] // 2
     for layer in range(num_layers):
         outputs = table[first + 2 * layer, 2]
-        out = _row(scratch, (layer % 2) * half, outputs)
-        _linear(flat, table, first + 2 * layer, x, out, layer < num_layers - 1)
+        out = row(scratch, (layer % 2) * half, outputs)
+        linear(flat, table, first + 2 * layer, x, out, layer < num_layers - 1)
         x = out
     return x
 
 
 @nb.njit(cache=True)
-def _selector_input(observation: np.ndarray, task: np.ndarray, fraction: np.float32, inputs: np.ndarray) -> None:
+def selector_input(observation: np.ndarray, task: np.ndarray, fraction: np.float32, inputs: np.ndarray) -> None:
     """Write ``(state, task, K / N)`` at the head of the (1, in) selector input row ``inputs``."""
     states, tasks = observation.shape[1], task.shape[1]
     inputs[0, :states] = observation[0]
@@ -377,8 +400,8 @@ def select_top_k(
     """
     layers, m = dims[LAYERS], dims[MODULES]
     n = layers * m
-    _selector_input(observation, task, np.float32(k) / np.float32(n), inputs)
-    scores = _mlp(flat, table, selector_entry(layers, m, 0), dims[SELECTOR_LAYERS], inputs, work)
+    selector_input(observation, task, np.float32(k) / np.float32(n), inputs)
+    scores = mlp(flat, table, selector_entry(layers, m, 0), dims[SELECTOR_LAYERS], inputs, work)
     order = np.argsort(scores[0])
     mask[:] = False
     for i in range(n - k, n):
@@ -405,12 +428,12 @@ def select_iterative(
     """
     layers, m = dims[LAYERS], dims[MODULES]
     n = layers * m
-    _selector_input(observation, task, np.float32(k) / np.float32(n), inputs)
+    selector_input(observation, task, np.float32(k) / np.float32(n), inputs)
     start = inputs.shape[1] - n
     inputs[0, start:] = 0.0
     first = selector_entry(layers, m, dims[SELECTOR_LAYERS])
     for _ in range(k):
-        logits = _mlp(flat, table, first, dims[ITERATIVE_LAYERS], inputs, work)
+        logits = mlp(flat, table, first, dims[ITERATIVE_LAYERS], inputs, work)
         best, pick = -np.inf, 0
         for j in range(n):
             if inputs[0, start + j] < 0.5 and logits[0, j] > best:

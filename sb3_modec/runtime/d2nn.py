@@ -27,6 +27,8 @@ from sb3_modec.runtime.masked_actor import MaskedActorRuntime, check_actor_folde
 from sb3_modec.runtime.sessions import BoundSession, session_options
 
 CONTROL_NODES_FILE = "control_nodes.onnx"
+#: Prefix of the control nodes' layers in the weights file (``control0.w`` ...), which the compiled backend reads
+CONTROL_NODES_PREFIX = "control"
 
 
 class D2NNRuntime(MaskedActorRuntime):
