@@ -30,7 +30,10 @@ from sb3_modec.runtime.manifest import MANIFEST_FILE
 #: compiled runtime its export loads with
 CASES = {
     "dsnet": (lambda: DSNet("MultiInputPolicy", scaled_env(), policy_kwargs=SMALL_POLICY, seed=0), CompiledBudgetedRuntime),
-    "rlaa": (lambda: RLAA("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0), CompiledBudgetedRuntime),
+    "rlaa": (
+        lambda: RLAA("MultiInputPolicy", make_modec_env(ENV_ID), policy_kwargs=SMALL_POLICY, seed=0),
+        CompiledBudgetedRuntime,
+    ),
     "d2nn": (
         lambda: D2NN("MultiInputPolicy", make_modec_env(ENV_ID), target_budget=8, policy_kwargs=D2NN_POLICY, seed=0),
         CompiledD2NNRuntime,
@@ -106,9 +109,9 @@ def test_compiled_runtime_bad_inputs(exported, tmp_path):
         weights = {name: entry for name, entry in manifest["weights"].items() if not name.startswith(prefix)}
         (old / MANIFEST_FILE).write_text(json.dumps({**manifest, "weights": weights}))
         (old / "weights.bin").write_bytes((folder / "weights.bin").read_bytes())
-        with pytest.raises(ValueError, match=f"no {prefix}0.w layers: export the model again"):
+        with pytest.raises(ValueError, match=rf"no {prefix}0\.w layers: export the model again"):
             load_compiled_runtime(old)
-    with pytest.raises(ValueError, match="no manifest.json"):
+    with pytest.raises(ValueError, match=r"no manifest\.json"):
         load_compiled_runtime(tmp_path)
 
 
