@@ -21,6 +21,7 @@ buffers like MoDeC's (:class:`~sb3_modec.runtime.sessions.BoundSession`). Writte
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from pathlib import Path
 from typing import ClassVar, Union
 
@@ -47,7 +48,55 @@ def configuration_prefix(index: int) -> str:
     return f"configuration{int(index)}."
 
 
-class BudgetedRuntime(StepRuntime):
+class BudgetedStepRuntime(StepRuntime):
+    """
+    The deployed pass of a DS-Net or RL-AA export on either backend (:class:`BudgetedRuntime`,
+    :class:`~sb3_modec.runtime.compiled_baselines.CompiledBudgetedRuntime`): the gate's configuration within K, then
+    that configuration.
+
+    A subclass sets ``num_budgets`` (N) and provides :attr:`num_configurations` and, for the inputs in the step's
+    buffers, :meth:`_choose` and :meth:`_run_configuration`.
+    """
+
+    num_budgets: int
+
+    @property
+    @abstractmethod
+    def num_configurations(self) -> int:
+        """Number of configurations C (0: the cheapest)."""
+
+    @abstractmethod
+    def _choose(self, k: int) -> int:
+        """The gate's configuration for a module budget K (checked here)."""
+
+    @abstractmethod
+    def _run_configuration(self, index: int) -> np.ndarray:
+        """A checked configuration index's deterministic action."""
+
+    def choose(self, observation: np.ndarray, task: np.ndarray, k: int) -> int:
+        """
+        The configuration the gate picks for one state within the module budget K (``policy.configuration(obs)``).
+
+        :param observation: One state (any shape with ``observation_dim`` values)
+        :param task: The task one-hot
+        :param k: The module budget, 1..N
+        """
+        self._write_inputs(observation, task)
+        return self._choose(k)
+
+    def run_configuration(self, observation: np.ndarray, task: np.ndarray, index: int) -> np.ndarray:
+        """
+        One configuration's deterministic action, whatever the gate would pick.
+
+        :param index: Configuration index, 0..C - 1
+        """
+        if not 0 <= int(index) < self.num_configurations:
+            raise ValueError(f"configuration index must be in 0..{self.num_configurations - 1}, got {index}")
+        self._write_inputs(observation, task)
+        return self._run_configuration(int(index))
+
+
+class BudgetedRuntime(BudgetedStepRuntime):
     """
     Batch-1 deployed pass of an exported DS-Net or RL-AA policy: the gate's configuration within K, then its graph.
 
@@ -89,27 +138,8 @@ class BudgetedRuntime(StepRuntime):
         self._gate.run()
         return int(self._choice_buffer[0])
 
-    def choose(self, observation: np.ndarray, task: np.ndarray, k: int) -> int:
-        """
-        The configuration the gate picks for one state within the module budget K (``policy.configuration(obs)``).
-
-        :param observation: One state (any shape with ``observation_dim`` values)
-        :param task: The task one-hot
-        :param k: The module budget, 1..N
-        """
-        self._write_inputs(observation, task)
-        return self._choose(k)
-
-    def run_configuration(self, observation: np.ndarray, task: np.ndarray, index: int) -> np.ndarray:
-        """
-        One configuration's deterministic action, whatever the gate would pick.
-
-        :param index: Configuration index, 0..C - 1
-        """
-        if not 0 <= int(index) < self.num_configurations:
-            raise ValueError(f"configuration index must be in 0..{self.num_configurations - 1}, got {index}")
-        self._write_inputs(observation, task)
-        self._configurations[int(index)].run()
+    def _run_configuration(self, index: int) -> np.ndarray:
+        self._configurations[index].run()
         return self._action_buffer[0].copy()
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:

@@ -26,11 +26,12 @@ import numpy as np
 
 from sb3_modec.runtime import compiled_baseline_pass as kernels
 from sb3_modec.runtime.base import StepRuntime, check_budget
-from sb3_modec.runtime.budgeted import GATE_PREFIX, REQUIRED_KEYS, configuration_prefix
+from sb3_modec.runtime.budgeted import GATE_PREFIX, REQUIRED_KEYS, BudgetedStepRuntime, configuration_prefix
 from sb3_modec.runtime.compiled import CompiledRuntime, load_soft_modular, unit_bounds
 from sb3_modec.runtime.compiled_pass import mlp_entries, scratch_size, table_entry
 from sb3_modec.runtime.d2nn import CONTROL_NODES_PREFIX
 from sb3_modec.runtime.drnet import REQUIRED_KEYS as DRNET_KEYS
+from sb3_modec.runtime.drnet import DRNetStepRuntime
 from sb3_modec.runtime.manifest import check_contents, manifest_method, read_manifest
 from sb3_modec.runtime.masked_actor import WEIGHTS_FILE
 
@@ -50,7 +51,19 @@ def _layers_entries(folder: Path, weights: dict, prefix: str) -> list[list[int]]
     return entries
 
 
-class CompiledBudgetedRuntime(StepRuntime):
+def _baseline_dims(runtime: StepRuntime, flat: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """The ``dims`` entries every baseline kernel reads: the step's sizes, N and whether the bounds are [-1, 1]."""
+    dims = np.zeros(kernels.NUM_BASELINE_DIMS, np.int64)
+    dims[[kernels.B_OBSERVATION, kernels.B_TASKS, kernels.B_BUDGETS]] = (
+        runtime.observation_dim,
+        runtime.num_tasks,
+        int(runtime.manifest["num_budgets"]),
+    )
+    dims[kernels.B_UNIT_BOUNDS] = unit_bounds(flat, table, kernels.BOUNDS)
+    return dims
+
+
+class CompiledBudgetedRuntime(BudgetedStepRuntime):
     """
     Batch-1 deployed pass of an exported DS-Net or RL-AA policy on compiled functions: the gate's configuration
     within K, then only that configuration (the numbers of :class:`~sb3_modec.runtime.BudgetedRuntime`).
@@ -87,16 +100,13 @@ class CompiledBudgetedRuntime(StepRuntime):
                 f"{folder}: the manifest's feasible table has shape {self._feasible.shape}, expected "
                 f"({self.num_budgets}, {len(prefixes) - 1})"
             )
-        dims = np.zeros(kernels.NUM_BASELINE_DIMS, np.int64)
-        dims[[kernels.B_OBSERVATION, kernels.B_TASKS, kernels.B_BUDGETS]] = (
-            self.observation_dim,
-            self.num_tasks,
-            self.num_budgets,
-        )
-        dims[kernels.B_UNIT_BOUNDS] = unit_bounds(self._flat, self._table, kernels.BOUNDS)
-        self._dims = dims
-        self._inputs = np.zeros(self.observation_dim + self.num_tasks + 1, np.float32)
-        self._work = np.zeros(2 * int(self._table[:, 1:].max()), np.float32)
+        dims = _baseline_dims(self, self._flat, self._table)
+        inputs = np.zeros(self.observation_dim + self.num_tasks + 1, np.float32)
+        work = np.zeros(2 * int(self._table[:, 1:].max()), np.float32)
+        # every kernel's arguments before the step's (the weights, their table and layout) and after it (work spaces)
+        self._weights = (self._flat, self._table, dims, self._layout, self._feasible)
+        self._step = (self._observation_buffer, self._task_buffer)
+        self._work = (inputs, work)
         # compile (or load from numba's cache) and run every function once: no step of an episode pays for it
         self._choose(self.num_budgets)
         self._run_configuration(0)
@@ -108,68 +118,18 @@ class CompiledBudgetedRuntime(StepRuntime):
         return int(self._layout.shape[0] - 1)
 
     def _choose(self, k: int) -> int:
-        return int(
-            kernels.gate_choice(
-                self._flat,
-                self._table,
-                self._dims,
-                self._layout,
-                self._feasible,
-                self._observation_buffer,
-                self._task_buffer,
-                check_budget(k, self.num_budgets),
-                self._inputs,
-                self._work,
-            )
-        )
+        return int(kernels.gate_choice(*self._weights, *self._step, check_budget(k, self.num_budgets), *self._work))
 
     def _run_configuration(self, index: int) -> np.ndarray:
-        kernels.configuration_action(
-            self._flat,
-            self._table,
-            self._dims,
-            self._layout,
-            index,
-            self._observation_buffer,
-            self._task_buffer,
-            self._inputs,
-            self._work,
-            self._action_buffer,
-        )
+        flat, table, dims, layout, _ = self._weights
+        kernels.configuration_action(flat, table, dims, layout, index, *self._step, *self._work, self._action_buffer)
         return self._action_buffer[0].copy()
-
-    def choose(self, observation: np.ndarray, task: np.ndarray, k: int) -> int:
-        """The configuration the gate picks for one state within the module budget K (``policy.configuration(obs)``)."""
-        self._write_inputs(observation, task)
-        return self._choose(k)
-
-    def run_configuration(self, observation: np.ndarray, task: np.ndarray, index: int) -> np.ndarray:
-        """
-        One configuration's deterministic action, whatever the gate would pick.
-
-        :param index: Configuration index, 0..C - 1
-        """
-        if not 0 <= int(index) < self.num_configurations:
-            raise ValueError(f"configuration index must be in 0..{self.num_configurations - 1}, got {index}")
-        self._write_inputs(observation, task)
-        return self._run_configuration(int(index))
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
         """The deployed pass: the gate's configuration within K, then only that configuration (one compiled call)."""
         self._write_inputs(observation, task)
-        kernels.budgeted_pass(
-            self._flat,
-            self._table,
-            self._dims,
-            self._layout,
-            self._feasible,
-            self._observation_buffer,
-            self._task_buffer,
-            check_budget(k, self.num_budgets),
-            self._inputs,
-            self._work,
-            self._action_buffer,
-        )
+        k = check_budget(k, self.num_budgets)
+        kernels.budgeted_pass(*self._weights, *self._step, k, *self._work, self._action_buffer)
         return self._action_buffer[0].copy()
 
     def __repr__(self) -> str:
@@ -199,23 +159,16 @@ class CompiledD2NNRuntime(StepRuntime):
         self.total_modules = self.num_layers * self.num_modules
         self._flat, self._table, self._dims = load_soft_modular(folder, manifest, (CONTROL_NODES_PREFIX,))
         self._scratch = np.zeros(scratch_size(self._dims), np.float32)
-        self._inputs = np.zeros((1, self.observation_dim + self.num_tasks), np.float32)
-        self._work = np.zeros(2 * int(self._table[:, 1:].max()), np.float32)
+        inputs = np.zeros((1, self.observation_dim + self.num_tasks), np.float32)
+        work = np.zeros(2 * int(self._table[:, 1:].max()), np.float32)
         self._mask = np.zeros(self.total_modules, dtype=bool)
+        # the control nodes' arguments (both kernels start with them)
+        self._control_args = (self._flat, self._table, self._dims, self._observation_buffer, self._task_buffer, inputs, work)
         self._control()  # compile (or load from numba's cache) and run every function once
         self.act(self._observation_buffer, self._task_buffer, self.num_budgets)
 
     def _control(self) -> np.ndarray:
-        kernels.control_mask(
-            self._flat,
-            self._table,
-            self._dims,
-            self._observation_buffer,
-            self._task_buffer,
-            self._inputs,
-            self._work,
-            self._mask,
-        )
+        kernels.control_mask(*self._control_args, self._mask)
         return self._mask.copy()
 
     def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
@@ -232,18 +185,7 @@ class CompiledD2NNRuntime(StepRuntime):
         """The deployed pass: the control nodes' mask, then only its modules (one compiled call; K is only checked)."""
         check_budget(k, self.num_budgets)
         self._write_inputs(observation, task)
-        kernels.d2nn_pass(
-            self._flat,
-            self._table,
-            self._dims,
-            self._observation_buffer,
-            self._task_buffer,
-            self._inputs,
-            self._work,
-            self._mask,
-            self._scratch,
-            self._action_buffer,
-        )
+        kernels.d2nn_pass(*self._control_args, self._mask, self._scratch, self._action_buffer)
         return self._action_buffer[0].copy()
 
     def __repr__(self) -> str:
@@ -253,7 +195,7 @@ class CompiledD2NNRuntime(StepRuntime):
         )
 
 
-class CompiledDRNetRuntime(StepRuntime):
+class CompiledDRNetRuntime(DRNetStepRuntime):
     """
     Batch-1 deployed pass of an exported DRNet policy on compiled functions: cell by cell, the gates on the cell's
     input, then only the used edges and active nodes (the numbers of :class:`~sb3_modec.runtime.DRNetRuntime`). The
@@ -270,13 +212,7 @@ class CompiledDRNetRuntime(StepRuntime):
         _check_weights(folder, manifest, tuple(key for key in DRNET_KEYS if key not in ("templates", "sessions")))
         super().__init__(folder, manifest, threads=1)
         self._flat = np.fromfile(folder / WEIGHTS_FILE, dtype=np.float32)
-        self.num_budgets = int(manifest["num_budgets"])
-        self.target_budget = int(manifest["target_budget"])
-        self.num_cells = int(manifest["num_cells"])
-        self.edge_sources = [int(e) for e in manifest["edge_sources"]]
-        self.edge_targets = [int(e) for e in manifest["edge_targets"]]
-        self.num_edges = len(self.edge_sources)
-        num_nodes, gate_layers = max(self.edge_targets) + 1, int(manifest["gate_layers"])
+        num_nodes, gate_layers = max(self.edge_targets) + 1, self.gate_layers
         weights = manifest["weights"]
         rows = [table_entry(weights, name) for name in ("low", "high", "stem.w", "stem.b", "mu.w", "mu.b")]
         for cell in range(self.num_cells):
@@ -289,13 +225,7 @@ class CompiledDRNetRuntime(StepRuntime):
         self._table = np.asarray(rows, dtype=np.int64)
         self._edges = np.asarray([self.edge_sources, self.edge_targets], dtype=np.int64)
         width = int(manifest["node_width"])
-        dims = np.zeros(kernels.NUM_BASELINE_DIMS, np.int64)
-        dims[[kernels.B_OBSERVATION, kernels.B_TASKS, kernels.B_BUDGETS]] = (
-            self.observation_dim,
-            self.num_tasks,
-            self.num_budgets,
-        )
-        dims[kernels.B_UNIT_BOUNDS] = unit_bounds(self._flat, self._table, kernels.BOUNDS)
+        dims = _baseline_dims(self, self._flat, self._table)
         dims[[kernels.D_CELLS, kernels.D_NODES, kernels.D_WIDTH, kernels.D_GATE_LAYERS]] = (
             self.num_cells,
             num_nodes,
@@ -324,24 +254,10 @@ class CompiledDRNetRuntime(StepRuntime):
             self._action_buffer,
         )
 
-    def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
-        """The (C, E) bool edge gates of the pass on one state (``policy.configuration(obs)``; the pass runs to find
-        them, as the gates of a cell read its input)."""
-        self._write_inputs(observation, task)
-        self._run()
-        return self._gates.copy()
-
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
         """Nothing to build for any state's paths (the ONNX backend's signature): 0."""
         self._write_inputs(observation, task)
         return 0
-
-    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """The deployed pass: cell by cell, the gates, then only the active paths (one compiled call; K only checked)."""
-        check_budget(k, self.num_budgets)
-        self._write_inputs(observation, task)
-        self._run()
-        return self._action_buffer[0].copy()
 
     def __repr__(self) -> str:
         return f"CompiledDRNetRuntime({str(self.folder)!r}, target_budget={self.target_budget}, {self.num_cells} cells)"

@@ -19,6 +19,7 @@ correct, as slow as the full cell), counted in :attr:`DRNetRuntime.misses`. nump
 from __future__ import annotations
 
 import warnings
+from abc import abstractmethod
 from collections.abc import Iterable
 from pathlib import Path
 from typing import ClassVar, Union
@@ -65,7 +66,54 @@ def used_edges(gates: np.ndarray, edge_sources: list[int], edge_targets: list[in
     return used
 
 
-class DRNetRuntime(StepRuntime):
+class DRNetStepRuntime(StepRuntime):
+    """
+    The deployed pass of a DRNet export on either backend (:class:`DRNetRuntime`,
+    :class:`~sb3_modec.runtime.compiled_baselines.CompiledDRNetRuntime`): cell by cell, the gates on the cell's input,
+    then only the active paths. The model's condition is fixed; the module budget K of an observation is only checked.
+
+    A subclass sets ``_gates`` ((C, E) bool, the last pass's edge gates) and provides :meth:`_run`, the pass on the
+    inputs in the step's buffers.
+
+    :param folder: The exported folder
+    :param manifest: Its manifest, read and checked by the subclass (:data:`REQUIRED_KEYS`)
+    :param threads: ONNX Runtime intra-op threads
+    """
+
+    _gates: np.ndarray
+
+    def __init__(self, folder: Union[str, Path], manifest: dict, threads: int = 1) -> None:
+        super().__init__(folder, manifest, threads)
+        #: N, the largest module budget K, and the condition the model was trained for
+        self.num_budgets = int(manifest["num_budgets"])
+        self.target_budget = int(manifest["target_budget"])
+        self.num_cells = int(manifest["num_cells"])
+        #: Edge e of a cell goes from edge_sources[e] (0: the cell input, i: node i - 1) into node edge_targets[e]
+        self.edge_sources = [int(e) for e in manifest["edge_sources"]]
+        self.edge_targets = [int(e) for e in manifest["edge_targets"]]
+        self.num_edges = len(self.edge_sources)
+        self.gate_layers = int(manifest["gate_layers"])
+
+    @abstractmethod
+    def _run(self) -> None:
+        """The pass on the inputs in the buffers: the gates into ``_gates``, the action into the action buffer."""
+
+    def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
+        """The (C, E) bool edge gates of the pass on one state (``policy.configuration(obs)``; the pass runs to find
+        them, as the gates of a cell read its input)."""
+        self._write_inputs(observation, task)
+        self._run()
+        return self._gates.copy()
+
+    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
+        """The deployed pass: cell by cell, the gates, then only the active paths (K is only checked)."""
+        check_budget(k, self.num_budgets)
+        self._write_inputs(observation, task)
+        self._run()
+        return self._action_buffer[0].copy()
+
+
+class DRNetRuntime(DRNetStepRuntime):
     """
     Batch-1 deployed pass of an exported DRNet policy (see the module docstring).
 
@@ -89,13 +137,6 @@ class DRNetRuntime(StepRuntime):
         check_contents(folder, manifest, REQUIRED_KEYS, [STEM_FILE, WEIGHTS_FILE, *templates])
         super().__init__(folder, manifest, threads)
         self.prepack = prepack
-        self.num_budgets = int(manifest["num_budgets"])
-        self.target_budget = int(manifest["target_budget"])
-        self.num_cells = int(manifest["num_cells"])
-        self.edge_sources = [int(e) for e in manifest["edge_sources"]]
-        self.edge_targets = [int(e) for e in manifest["edge_targets"]]
-        self.num_edges = len(self.edge_sources)
-        self.gate_layers = int(manifest["gate_layers"])
         flat = np.fromfile(self.folder / WEIGHTS_FILE, dtype=np.float32)
         self._arrays = {
             name: flat[offset // 4 : offset // 4 + int(np.prod(shape))].reshape(shape)
@@ -223,20 +264,6 @@ class DRNetRuntime(StepRuntime):
                 "full cell. Add sessions with prepare() (see .missed)",
                 stacklevel=4,
             )
-
-    def choose(self, observation: np.ndarray, task: np.ndarray) -> np.ndarray:
-        """The (C, E) bool edge gates of the pass on one state (``policy.configuration(obs)``; the pass runs to find
-        them, as the gates of a cell read its input)."""
-        self._write_inputs(observation, task)
-        self._run()
-        return self._gates.copy()
-
-    def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
-        """The deployed pass: cell by cell, the gates, then only the active paths (K is only checked)."""
-        check_budget(k, self.num_budgets)
-        self._write_inputs(observation, task)
-        self._run()
-        return self._action_buffer[0].copy()
 
     def __repr__(self) -> str:
         return (
