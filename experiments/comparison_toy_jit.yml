@@ -1,13 +1,13 @@
 # The host rows of experiments/comparison_toy.yml on the host's deployment runtime (host:jit, the compiled backend:
-# every method, MoDeC and the four baselines, one numba call per step on its export's weights) and, in the same run,
-# on ONNX Runtime (host:onnx). The same methods and seeds as comparison_toy.yml, hence the same trials when run with
-# the same --output (after it, this file trains nothing). Run it on a quiet machine: host timings are measured.
+# every method, MoDeC and the four baselines, one numba call per step on its export's weights; their ONNX Runtime
+# rows: comparison_toy_host.yml). The same methods and seeds as comparison_toy.yml, hence the same trials when run
+# with the same --output (after it, this file trains nothing). Run it on a quiet machine: host timings are measured.
 # python -m sb3_modec compare experiments/comparison_toy_jit.yml --output comparisons/comparison_toy
 # The condition grids are comparison_toy.yml's (see the reasons there).
 env: sb3_modec/ToyReach-v0
 n_timesteps: 8000
 seeds: [0, 1, 2]
-devices: [host:jit, host:onnx]  # measured
+devices: [host:jit]  # measured
 budgets: derived
 num_budgets: 5
 episodes: 30
