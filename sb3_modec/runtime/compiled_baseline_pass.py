@@ -31,6 +31,7 @@ from sb3_modec.runtime.compiled_pass import (
     row,
     selector_entry,
     selector_input,
+    state_task_input,
 )
 
 #: ``dims`` entries of :func:`budgeted_pass` and :func:`drnet_pass`
@@ -42,14 +43,6 @@ BOUNDS = 0
 #: DRNet's table after the bounds: the stem (weights, bias), the head (weights, bias), then per cell its gate MLP's
 #: layers and its nodes (weights, bias each)
 DRNET_STEM, DRNET_MU, DRNET_CELLS = 2, 4, 6
-
-
-@nb.njit(cache=True)
-def state_task_input(observation: np.ndarray, task: np.ndarray, inputs: np.ndarray) -> None:
-    """Write ``concat(state, task)`` into the (1, observation + tasks) row ``inputs``."""
-    states = observation.shape[1]
-    inputs[0, :states] = observation[0]
-    inputs[0, states:] = task[0]
 
 
 @nb.njit(cache=True)

@@ -178,7 +178,6 @@ class CompiledD2NNRuntime(StepRuntime):
 
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
         """Nothing to build for any state's mask (the ONNX backend's signature): 0."""
-        self._write_inputs(observation, task)
         return 0
 
     def act(self, observation: np.ndarray, task: np.ndarray, k: int) -> np.ndarray:
@@ -256,7 +255,6 @@ class CompiledDRNetRuntime(DRNetStepRuntime):
 
     def prepare_state(self, observation: np.ndarray, task: np.ndarray) -> int:
         """Nothing to build for any state's paths (the ONNX backend's signature): 0."""
-        self._write_inputs(observation, task)
         return 0
 
     def __repr__(self) -> str:

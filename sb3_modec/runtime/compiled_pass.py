@@ -277,6 +277,14 @@ def bounded_action(flat: np.ndarray, table: np.ndarray, bounds: int, unit_bounds
 
 
 @nb.njit(cache=True)
+def state_task_input(observation: np.ndarray, task: np.ndarray, inputs: np.ndarray) -> None:
+    """Write ``concat(state, task)`` into the (1, observation + tasks) row ``inputs``."""
+    states = observation.shape[1]
+    inputs[0, :states] = observation[0]
+    inputs[0, states:] = task[0]
+
+
+@nb.njit(cache=True)
 def actor_pass(
     flat: np.ndarray,
     table: np.ndarray,
@@ -316,8 +324,7 @@ def actor_pass(
     offset += max(layers - 1, 1) * m2
     weights = scratch[offset : offset + m]
     state_task = row(scratch, offset + m, states + tasks)
-    state_task[0, :states] = observation[0]
-    state_task[0, states:] = task[0]
+    state_task_input(observation, task, state_task)
 
     linear(flat, table, ENC_W, state_task, encoded, False)  # f(s, task)
     for i in range(width):  # ReLU(f(s, task)): the single source of layer 0
