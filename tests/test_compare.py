@@ -211,26 +211,76 @@ def test_missing_env_key_is_named(tmp_path):
         load_experiment(path)
 
 
-@pytest.mark.parametrize("budget_range, expected", [(None, None), ("reference", None), ("all", "all")])
+def fake_seed_calibrations(monkeypatch, ranges: dict[int, tuple[float, float]]) -> list:
+    """
+    Seeds' methods and calibrations for :func:`evaluate_seeds`, without models: every seed has "random modules",
+    MoDeC (both adaptive) and D2NN, and an adaptive method's calibration on seed s needs ``ranges[s][0]`` ms for K = 1
+    and ``ranges[s][1]`` for K = N. Returns the list of calibrations made: (seed, device name, method names).
+    """
+    calibrated = []
+
+    def methods(experiment, finished, seed, output):
+        return [
+            SimpleNamespace(name=name, adaptive=adaptive, seed=seed)
+            for name, adaptive in (("random modules", True), ("MoDeC", True), ("D2NN", False))
+        ]
+
+    def calibrate(methods, device, envs, seed):
+        calibrated.append((methods[0].seed, device.name, [method.name for method in methods]))
+        low, high = ranges[methods[0].seed]
+        adapter = SimpleNamespace(min_budget_ms=low, latency_range_ms=(0.9 * low, high))
+        return {method.name: SimpleNamespace(adapter=adapter, samples=[(1, low), (16, high)]) for method in methods}
+
+    monkeypatch.setattr(aggregate_module, "load_models", methods)
+    monkeypatch.setattr(aggregate_module, "method_envs", lambda methods, env_id, env_kwargs: {})
+    monkeypatch.setattr(aggregate_module, "calibrate_adaptive", calibrate)
+    return calibrated
+
+
+@pytest.mark.parametrize("budget_range, expected", [(None, ["MoDeC"]), ("all", ["MoDeC", "random modules"])])
 def test_budget_range_chooses_whose_calibration_derives_the_budgets(tmp_path, monkeypatch, budget_range, expected):
     """``budget_range: all`` derives the budgets over every adaptive method's range (evaluate's ``--reference all``);
-    by default over the reference method's, which evaluate_seeds puts first."""
+    by default over the reference method's, which evaluate_seeds puts first. The seed's evaluation reuses those
+    calibrations and their devices."""
     changes = {} if budget_range is None else {"budget_range": budget_range}
     experiment = load_experiment(write_experiment(tmp_path, **changes))
     assert experiment.budget_range == (budget_range or "reference")
+    calibrated = fake_seed_calibrations(monkeypatch, {0: (1.0, 2.0)})
     calls = []
 
-    def fake_evaluate(methods, *args, **kwargs):
-        calls.append(([method.name for method in methods], kwargs["reference"]))
-        results = synthetic_results(0, {1.0: (2, None, None)})
-        results.budgets = {load_device("orin").label: [1.0]}  # as evaluate_constrained names a device
-        return results
+    def fake_evaluate(methods, devices, env_id, **kwargs):
+        calls.append(([method.name for method in methods], [device.name for device in devices], kwargs))
+        return synthetic_results(0, {1.0: (2, None, None)}, device=load_device("orin").label)
 
-    methods = [SimpleNamespace(name=name) for name in ("random modules", "MoDeC", "D2NN")]
-    monkeypatch.setattr(aggregate_module, "load_models", lambda experiment, finished, seed, output: methods)
     monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
     evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
-    assert calls == [(["MoDeC", "random modules", "D2NN"], expected)]
+    assert calibrated == [(0, "orin", expected)]
+    ((names, devices, kwargs),) = calls
+    assert names == ["MoDeC", "random modules", "D2NN"] and devices == ["orin"]
+    assert kwargs["budgets"] == {"orin": [1.0, 2.0]} and kwargs["check_feasible"]
+    assert sorted(kwargs["calibrations"]["orin"]) == sorted(expected)
+
+
+def test_derived_budgets_afford_k1_on_every_seeds_calibration(tmp_path, monkeypatch):
+    """Every seed is calibrated before any cell runs; the budgets run from the slowest seed's K = 1 need to the
+    largest calibrated latency, and every seed's evaluation gets them (checked for feasibility) with its own
+    calibrations. (Derived from the first seed's alone, seed 1's K = 1 would miss the lowest budget.)"""
+    experiment = load_experiment(write_experiment(tmp_path, seeds=[0, 1, 2]))
+    calibrated = fake_seed_calibrations(monkeypatch, {0: (1.0, 3.0), 1: (1.5, 2.5), 2: (1.2, 3.5)})
+    calls = []
+
+    def fake_evaluate(methods, devices, env_id, **kwargs):
+        seed = methods[0].seed
+        calls.append((seed, kwargs["budgets"], kwargs["check_feasible"], kwargs["calibrations"]["orin"]["MoDeC"]))
+        return synthetic_results(seed, {1.5: (2, None, None)}, device=load_device("orin").label)
+
+    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    per_seed = evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
+    assert [seed for seed, _, _ in calibrated] == [0, 1, 2] and sorted(per_seed) == [0, 1, 2]
+    assert [(seed, budgets, check) for seed, budgets, check, _ in calls] == [
+        (seed, {"orin": [1.5, 3.5]}, True) for seed in (0, 1, 2)
+    ]
+    assert [calibration.adapter.min_budget_ms for *_, calibration in calls] == [1.0, 1.5, 1.2]
 
 
 def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budgets(tmp_path, monkeypatch):
@@ -240,23 +290,22 @@ def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budg
     path = write_experiment(tmp_path, seeds=[0, 1], env_kwargs={"num_tasks": 4}, eval_splits=splits)
     experiment = load_experiment(path)
     assert experiment.eval_splits == splits
+    fake_seed_calibrations(monkeypatch, {0: (1.0, 2.0), 1: (1.5, 2.0)})
     calls = []
 
     def fake_evaluate(methods, devices, env_id, **kwargs):
         calls.append((kwargs["env_kwargs"], kwargs["budgets"], kwargs["check_feasible"]))
         successes = 2 if kwargs["env_kwargs"].get("goal_radius") is None else 1  # the second split: lower success
-        return synthetic_results(0, {1.5: (successes, None, None)}, device=load_device("orin").label)
+        return synthetic_results(0, {1.5: (successes, None, None), 2.0: (2, None, None)}, device=load_device("orin").label)
 
-    methods = [SimpleNamespace(name=name) for name in ("MoDeC", "D2NN")]
-    monkeypatch.setattr(aggregate_module, "load_models", lambda experiment, finished, seed, output: methods)
     monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
     monkeypatch.setattr(runner_module, "train_comparison", lambda *args: (experiment, tmp_path / "out", TrialOutcome()))
     (tmp_path / "out").mkdir()
     run = run_comparison(path, tmp_path / "out", verbose=0, command="compare tiny.yml")
-    derived = {"orin": [1.5]}
+    derived = {"orin": [1.5, 2.0]}
     assert calls == [
-        ({"num_tasks": 4}, None, True),  # seen, seed 0: derives the budgets
-        ({"num_tasks": 4}, derived, False),  # seen, seed 1
+        ({"num_tasks": 4}, derived, True),  # seen: derived from both seeds' calibrations
+        ({"num_tasks": 4}, derived, True),
         ({"num_tasks": 4, "goal_radius": 0.05}, derived, False),  # unseen, both seeds on the seen split's budgets
         ({"num_tasks": 4, "goal_radius": 0.05}, derived, False),
     ]

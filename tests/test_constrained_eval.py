@@ -14,7 +14,7 @@ from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.devices.calibration import fit_device_adapter
 from sb3_modec.envs import ToyReachEnv
 from sb3_modec.evaluation import Method, evaluate_constrained, modec_methods, run_cell
-from sb3_modec.evaluation.constrained import derive_budgets, warn_if_within_noise
+from sb3_modec.evaluation.constrained import derive_budgets, derive_shared_budgets, warn_if_within_noise
 from sb3_modec.evaluation.episodes import random_policy_episodes
 from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass
 from sb3_modec.evaluation.report import markdown_table, random_policy_line, write_report
@@ -131,6 +131,30 @@ def test_violations_and_previous_action_reuse_counted_exactly(model):
     assert any(violated[i] and i in first_steps for i in range(steps))  # the zero-action case is exercised
     assert cell.mean_k == 16 and cell.mean_flops == model.policy.pass_cost(th.ones(16), "full").flops
     assert cell.mean_latency_ms == pytest.approx(np.mean([script[i % len(script)] for i in range(steps)]))
+
+
+class SlowLinearDevice(LinearDevice):
+    """:class:`LinearDevice` at half its speed (a model timed while the machine was slower)."""
+
+    def latency_ms(self, cost: PassCost, run_pass) -> float:
+        return 2 * super().latency_ms(cost, run_pass)
+
+
+def test_shared_budgets_afford_k1_on_every_groups_calibration():
+    """Budgets shared by several calibrations (a comparison's seeds) start where the slowest one affords K = 1, unlike
+    the union's range (budget_range: all), whose lowest budget only the fastest one meets."""
+    factory = lambda k: (PassCost(k=k, flops=1000 * k, num_kernels=10, param_bytes=100), no_op)  # noqa: E731
+    fast, _ = fit_device_adapter(LinearDevice(0), factory, 16, EVAL_SAMPLES_PER_K, penalty=EVAL_PENALTY)
+    slow, _ = fit_device_adapter(SlowLinearDevice(1), factory, 16, EVAL_SAMPLES_PER_K, penalty=EVAL_PENALTY)
+    assert slow.min_budget_ms > fast.latency_range_ms[1]  # the slow calibration's K = 1 is above every fast budget
+    shared = derive_shared_budgets([[fast], [slow]], 3)
+    assert not fast.below_minimum(shared).any() and not slow.below_minimum(shared).any()
+    assert shared[0] == pytest.approx(slow.min_budget_ms, abs=1e-3) and shared[-1] == derive_budgets(slow, 3)[-1]
+    assert derive_shared_budgets([[fast]], 3) == derive_budgets(fast, 3)
+    union = derive_budgets([fast, slow], 3)
+    assert union[0] == derive_budgets(fast, 3)[0] and slow.below_minimum(union[0])
+    with pytest.raises(ValueError, match="number of budgets"):
+        derive_shared_budgets([[fast]], 0)
 
 
 def test_adapter_violation_rate_on_held_out_samples():

@@ -5,10 +5,12 @@ budgets, episodes and start states (the experiment's ``eval_seed``), each method
 ``evaluate`` does it. The evaluation runs in the driver, one model at a time and not as parallel Ray tasks: a host
 device times real passes, and passes timed side by side on shared cores would measure each other.
 
-Derived budgets come from the first seed's calibration of the experiment's reference method (``budget_range:
-all``: of every adaptive method, spanning their union, as ``evaluate --reference all`` does), and are then given to
-every other seed, so that all seeds' cells line up. An experiment with ``eval_splits`` (e.g. seen and unseen goals)
-evaluates every seed once per split, with the budgets of the first split, so that the splits' cells line up too.
+Derived budgets come from every seed's calibration of the experiment's reference method (``budget_range: all``: of
+every adaptive method, spanning their union, as ``evaluate --reference all`` does), measured before any cell runs:
+from the largest of the seeds' K = 1 needs to the largest calibrated latency of any seed (:func:`shared_budgets`).
+Every seed is evaluated on them, so that all seeds' cells line up, and every seed's reference can run at the lowest.
+An experiment with ``eval_splits`` (e.g. seen and unseen goals) evaluates every seed once per split, with the
+budgets of the first split, so that the splits' cells line up too.
 
 Aggregation: per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval
 of that mean (Student t over the seeds' success rates), FLOPs and violation rate are means over seeds. A cell that
@@ -30,11 +32,18 @@ from scipy import stats
 
 from sb3_modec.compare.experiment import Experiment, slug
 from sb3_modec.compare.trials import MODEL_FILE, TrialSpec
-from sb3_modec.evaluation.constrained import ALL_METHODS, evaluate_constrained
+from sb3_modec.devices import Device, load_device
+from sb3_modec.evaluation.constrained import (
+    calibrate_adaptive,
+    derive_shared_budgets,
+    evaluate_constrained,
+    method_envs,
+    warn_if_within_noise,
+)
 from sb3_modec.evaluation.methods import EvaluationMethod, Method
 from sb3_modec.evaluation.models import load_methods
 from sb3_modec.evaluation.report import MISSING, format_budget, format_flops
-from sb3_modec.evaluation.results import NO_MODEL, ConstrainedResults
+from sb3_modec.evaluation.results import NO_MODEL, Calibration, ConstrainedResults
 
 #: A cell a seed could not run because the method has no model of that seed (its trials failed)
 NOT_TRAINED = "not trained"
@@ -168,42 +177,87 @@ def evaluate_seeds(
     :param env_kwargs: Kwargs of the evaluation env (default: the experiment's ``env_kwargs``; one split's with
         ``eval_splits``)
     :param budgets: Budgets (ms) by device name, derived for an earlier split (:func:`budgets_by_device`); default:
-        the experiment's, or derived from the first seed's calibration
+        the experiment's, or derived from every seed's calibration (:func:`calibrate_references`)
     :return: Seed -> :class:`~sb3_modec.evaluation.results.ConstrainedResults`
     """
-    results: dict[int, ConstrainedResults] = {}
+    env_kwargs = experiment.env_kwargs if env_kwargs is None else env_kwargs
     derive = budgets is None and experiment.budgets is None
     chosen: Any = experiment.budgets if budgets is None else budgets
+    methods_by_seed = {}
     for seed in experiment.seeds:
         methods = load_models(experiment, finished, seed, output)
         reference = [method for method in methods if method.name == experiment.reference]
-        if not reference:
-            continue
-        ordered = reference + [method for method in methods if method.name != experiment.reference]
+        if reference:
+            methods_by_seed[seed] = reference + [method for method in methods if method.name != experiment.reference]
+    prepared = {}
+    if derive and methods_by_seed:
+        prepared = {seed: calibrate_references(experiment, methods, env_kwargs) for seed, methods in methods_by_seed.items()}
+        chosen = shared_budgets(experiment, list(prepared.values()))
+    results: dict[int, ConstrainedResults] = {}
+    for seed, methods in methods_by_seed.items():
+        devices, calibrations = prepared.get(seed, (experiment.devices, None))
         results[seed] = evaluate_constrained(
-            ordered,
-            experiment.devices,
+            methods,
+            devices,
             experiment.env,
             budgets=chosen,
             n_episodes=experiment.episodes,
             num_budgets=experiment.num_budgets,
             seed=experiment.eval_seed,
             progress_bar=progress_bar,
-            env_kwargs=experiment.env_kwargs if env_kwargs is None else env_kwargs,
-            reference=ALL_METHODS if experiment.budget_range == "all" else None,
-            # derived budgets: only the calibration they come from is sure to fit K = 1 at the lowest
-            check_feasible=experiment.budgets is not None or (derive and not results),
+            env_kwargs=env_kwargs,
+            # every seed's reference meets budgets derived from every seed's calibration; another split's, not always
+            check_feasible=experiment.budgets is not None or derive,
             random_reference=not results,  # the random-action floor does not depend on the models: once
+            calibrations=calibrations,
         )
-        if chosen is None:  # derived from the first seed's reference calibration, then fixed for the others
-            chosen = budgets_by_device(experiment, results[seed])
     return results
+
+
+def calibrate_references(
+    experiment: Experiment, methods: list[EvaluationMethod], env_kwargs: Optional[dict[str, Any]]
+) -> tuple[list[Device], dict[str, dict[str, Calibration]]]:
+    """
+    One seed's calibrations of the methods that derive the budgets (the reference; every adaptive method with
+    ``budget_range: all``) on every device, as :func:`~sb3_modec.evaluation.evaluate_constrained` would measure them
+    first: the seed's evaluation reuses both the calibrations and the devices (a simulated device's jitter goes on
+    from where they left it).
+
+    Why before any cell: budgets derived from one seed's calibration need not fit another seed's. On the host a later
+    seed's calibration can come out slower than the first's at every K (the machine's speed moves), and then that
+    seed's K = 1 misses every budget. Derived from every seed's (:func:`shared_budgets`), the lowest budget affords
+    K = 1 on every seed's calibration, which its evaluation then uses.
+
+    :param experiment: The experiment
+    :param methods: The seed's methods
+    :param env_kwargs: Kwargs of the evaluation env
+    :return: The seed's devices, and device name -> method name -> calibration
+    """
+    derive = [m for m in methods if m.adaptive and (experiment.budget_range == "all" or m.name == experiment.reference)]
+    envs = method_envs(derive, experiment.env, env_kwargs)
+    devices = [load_device(spec, seed=experiment.eval_seed) for spec in experiment.devices]
+    calibrations = {device.name: calibrate_adaptive(derive, device, envs, seed=experiment.eval_seed) for device in devices}
+    return devices, calibrations
+
+
+def shared_budgets(
+    experiment: Experiment, prepared: list[tuple[list[Device], dict[str, dict[str, Calibration]]]]
+) -> dict[str, list[float]]:
+    """
+    Every device's ``num_budgets`` budgets over all seeds' calibrations (:func:`calibrate_references`), by device
+    name (:func:`~sb3_modec.evaluation.constrained.derive_shared_budgets`: a seed's calibrations are a group).
+    """
+    budgets = {}
+    for device in prepared[0][0]:
+        groups = [list(calibrations[device.name].values()) for _, calibrations in prepared]
+        adapters = [[calibration.adapter for calibration in group] for group in groups]
+        budgets[device.name] = derive_shared_budgets(adapters, experiment.num_budgets)  # type: ignore[arg-type]
+        warn_if_within_noise(budgets[device.name], [c.samples for group in groups for c in group], device.label)
+    return budgets
 
 
 def budgets_by_device(experiment: Experiment, results: ConstrainedResults) -> dict[str, list[float]]:
     """An evaluation's budgets (ms) by device name, as an experiment's ``budgets`` gives them."""
-    from sb3_modec.devices import load_device
-
     names = {load_device(spec).label: load_device(spec).name for spec in experiment.devices}
     return {names[label]: values for label, values in results.budgets.items()}
 

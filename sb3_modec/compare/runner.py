@@ -201,12 +201,13 @@ def _report(
         + (
             "given in the experiment file."
             if experiment.budgets is not None
-            else f"{experiment.num_budgets} per device, derived from the first seed's calibration "
+            else f"{experiment.num_budgets} per device, derived from every seed's calibration "
             + (
-                "of every adaptive method (the union of their ranges)."
+                "of every adaptive method (the union of their ranges"
                 if experiment.budget_range == "all"
-                else f"of the reference method ({experiment.reference}'s range)."
+                else f"of the reference method ({experiment.reference}'s range"
             )
+            + "; the lowest is what K = 1 needs on the slowest seed's)."
         ),
         "- Success: mean over seeds ± 95% CI of that mean (Student t over the seeds); FLOPs: multiply-adds of the "
         "pass; violation: steps over the budget (the previous action is applied). `-`: budget below what K = 1 "

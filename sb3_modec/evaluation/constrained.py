@@ -80,14 +80,28 @@ def derive_budgets(adapter: Union[DeviceAdapter, Sequence[DeviceAdapter]], count
     :param count: Number of budgets
     :return: Budgets in ms, rounded up to the microsecond (so the lowest one stays feasible)
     """
+    return derive_shared_budgets([[adapter] if isinstance(adapter, DeviceAdapter) else list(adapter)], count)
+
+
+def derive_shared_budgets(groups: Sequence[Sequence[DeviceAdapter]], count: int = DEFAULT_NUM_BUDGETS) -> list[float]:
+    """
+    Budgets over several groups' calibrated ranges (e.g. a comparison's seeds, a group each), that every group can
+    meet: each group's range is that of :func:`derive_budgets`, and the budgets run from the largest of the groups'
+    lowest budgets (so the lowest one affords K = 1 in every group) to the largest calibrated latency of any.
+
+    :param groups: The fitted adapters of each group on the device
+    :param count: Number of budgets
+    :return: Budgets in ms, rounded up to the microsecond
+    """
     if count < 1:
         raise ValueError(f"the number of budgets must be >= 1, got {count}")
-    adapters = [adapter] if isinstance(adapter, DeviceAdapter) else list(adapter)
-    for fitted in adapters:
-        assert fitted.min_budget_ms is not None and fitted.latency_range_ms is not None
-    low = min(float(fitted.min_budget_ms) for fitted in adapters)  # type: ignore[arg-type]
-    high = max(max(fitted.latency_range_ms[1], fitted.min_budget_ms) for fitted in adapters)  # type: ignore[index,type-var]
-    return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(low, high, count)]
+    lows, highs = [], []
+    for adapters in groups:
+        for fitted in adapters:
+            assert fitted.min_budget_ms is not None and fitted.latency_range_ms is not None
+        lows.append(min(float(fitted.min_budget_ms) for fitted in adapters))  # type: ignore[arg-type]
+        highs.append(max(max(fitted.latency_range_ms[1], fitted.min_budget_ms) for fitted in adapters))  # type: ignore[index,type-var]
+    return [float(np.ceil(budget * 1e3) / 1e3) for budget in np.linspace(max(lows), max(highs), count)]
 
 
 def warn_if_within_noise(budgets: Sequence[float], samples: Sequence[Sequence[tuple[int, float]]], device: str) -> None:
@@ -241,6 +255,7 @@ def plan_device(
     reference: Optional[str] = None,
     num_states: int = DEFAULT_NUM_STATES,
     check_feasible: bool = True,
+    calibrated: Optional[Mapping[str, Calibration]] = None,
 ) -> DevicePlan:
     """
     Calibrate the adaptive methods on a device, then fix and check its budgets (see :func:`evaluate_constrained`).
@@ -259,12 +274,12 @@ def plan_device(
         :data:`ALL_METHODS`: the range of all of them)
     :param num_states: Distinct env states each per-condition model is timed on (its own rollouts)
     :param check_feasible: Raise for a budget no method can meet (with ``on_infeasible="skip"``)
+    :param calibrated: Method name -> its calibration on this device, measured beforehand (the others are measured
+        here, see :func:`calibrate_adaptive`)
     """
-    calibrations = {
-        method.name: calibrate_method(method, device, envs[method.name], **calibration_kwargs)
-        for method in methods
-        if method.adaptive
-    }
+    measured = dict(calibrated or {})
+    measured.update(calibrate_adaptive([m for m in methods if m.name not in measured], device, envs, **calibration_kwargs))
+    calibrations = {method.name: measured[method.name] for method in methods if method.adaptive}
     # per-condition models fit no adapter (no penalty) and take samples_per_k rounds
     condition_kwargs = {key: value for key, value in calibration_kwargs.items() if key not in ("penalty", "min_seconds")}
     conditions = {
@@ -300,6 +315,38 @@ def plan_device(
     for budget in moving:
         check_budgets(budget.bounds, device.label)
     return DevicePlan(device, calibrations, [*checked, *moving], derived, conditions)
+
+
+def calibrate_adaptive(
+    methods: Sequence[EvaluationMethod], device: Device, envs: Mapping[str, BudgetWrapper], **calibration_kwargs: Any
+) -> dict[str, Calibration]:
+    """
+    Calibrate the adaptive methods among ``methods`` on a device (:func:`~sb3_modec.evaluation.methods.calibrate_method`).
+
+    :param methods: The methods (the others than the adaptive ones are left out)
+    :param device: The device
+    :param envs: Method name -> evaluation env (:func:`method_envs`)
+    :param calibration_kwargs: Keyword arguments of :func:`~sb3_modec.evaluation.methods.calibrate_method` (for
+        calibrations given to :func:`evaluate_constrained`, the same as its own)
+    :return: Method name -> calibration
+    """
+    return {
+        method.name: calibrate_method(method, device, envs[method.name], **calibration_kwargs)
+        for method in methods
+        if method.adaptive
+    }
+
+
+def method_envs(
+    methods: Sequence[EvaluationMethod], env_id: str, env_kwargs: Optional[dict[str, Any]] = None
+) -> dict[str, BudgetWrapper]:
+    """Method name -> an evaluation env of ``env_id`` for it; ``ValueError`` if its policy's observation space differs."""
+    envs = {}
+    for method in methods:
+        envs[method.name] = make_modec_env(env_id, num_modules=method.total_modules, **(env_kwargs or {}))
+        if envs[method.name].observation_space != method.observation_space:
+            raise ValueError(f"method {method.name!r}: the policy's observation space does not match the env {env_id!r}")
+    return envs
 
 
 def check_settings(
@@ -340,6 +387,7 @@ def evaluate_constrained(
     check_feasible: bool = True,
     calibration_seconds: Optional[float] = None,
     random_reference: bool = True,
+    calibrations: Optional[Mapping[str, Mapping[str, Calibration]]] = None,
 ) -> ConstrainedResults:
     """
     Constrained evaluation of several methods on several devices (see the module docstring for the protocol).
@@ -384,6 +432,9 @@ def evaluate_constrained(
         ``samples_per_k`` rounds)
     :param random_reference: Also run ``n_episodes`` of uniform random actions from the same first-reset seed
         (:attr:`ConstrainedResults.random_policy`: the floor the methods' success is read against)
+    :param calibrations: Device name -> method name -> calibration measured beforehand on that device object (given
+        in ``devices``) with these calibration settings (:func:`calibrate_adaptive`), e.g. to derive budgets from
+        several models' calibrations (:func:`derive_shared_budgets`); the methods it leaves out are calibrated here
     """
     names = [method.name for method in methods]
     check_settings(names, len(devices), n_episodes, quantile, on_infeasible)
@@ -392,11 +443,7 @@ def evaluate_constrained(
         unknown = sorted(set(budgets) - {device.name for device in loaded})
         if unknown:
             raise ValueError(f"budgets given for devices {unknown} that are not evaluated ({[d.name for d in loaded]})")
-    envs = {}
-    for method in methods:
-        envs[method.name] = make_modec_env(env_id, num_modules=method.total_modules, **(env_kwargs or {}))
-        if envs[method.name].observation_space != method.observation_space:
-            raise ValueError(f"method {method.name!r}: the policy's observation space does not match the env {env_id!r}")
+    envs = method_envs(methods, env_id, env_kwargs)
     online_kwargs = (dict(online_adapter) if isinstance(online_adapter, Mapping) else {}) if online_adapter else None
     if online_kwargs is not None:
         OnlineDeviceAdapter.check_settings(**online_kwargs)
@@ -421,6 +468,7 @@ def evaluate_constrained(
             reference,
             num_states,
             check_feasible,
+            (calibrations or {}).get(device.name),
         )
         for device in loaded
     ]
