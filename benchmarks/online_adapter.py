@@ -33,7 +33,7 @@ from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.devices.calibration import latency_targets
 from sb3_modec.devices.online_adapter import DEFAULT_REFIT_EVERY, DEFAULT_WINDOW, OnlineDeviceAdapter
 from sb3_modec.evaluation import Method, run_cell
-from sb3_modec.evaluation.constrained import derive_budgets
+from sb3_modec.evaluation.budget_derivation import derive_budgets
 from sb3_modec.evaluation.methods import calibrate_method
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "online_adapter.md"

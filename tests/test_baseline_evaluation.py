@@ -15,7 +15,7 @@ from sb3_modec.cli import main
 from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.evaluation import evaluate_constrained, run_cell
 from sb3_modec.evaluation.baseline_methods import BaselineMethod, PerConditionMethod, calibrate_conditions, choose_model
-from sb3_modec.evaluation.constrained import derive_budgets
+from sb3_modec.evaluation.budget_derivation import derive_budgets
 from sb3_modec.evaluation.methods import calibrate_method
 from sb3_modec.evaluation.models import load_methods, load_model, model_algorithm
 from sb3_modec.evaluation.report import markdown_table

@@ -14,7 +14,7 @@ from sb3_modec.devices import Device, PassCost, load_device
 from sb3_modec.devices.calibration import fit_device_adapter
 from sb3_modec.envs import ToyReachEnv
 from sb3_modec.evaluation import Method, evaluate_constrained, modec_methods, run_cell
-from sb3_modec.evaluation.constrained import derive_budgets, derive_shared_budgets, warn_if_within_noise
+from sb3_modec.evaluation.budget_derivation import derive_budgets, derive_shared_budgets, warn_if_within_noise
 from sb3_modec.evaluation.episodes import random_policy_episodes
 from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass
 from sb3_modec.evaluation.report import markdown_table, random_policy_line, write_report

@@ -33,13 +33,8 @@ from scipy import stats
 from sb3_modec.compare.experiment import Experiment, slug
 from sb3_modec.compare.trials import MODEL_FILE, TrialSpec
 from sb3_modec.devices import Device, load_device
-from sb3_modec.evaluation.constrained import (
-    calibrate_adaptive,
-    derive_shared_budgets,
-    evaluate_constrained,
-    method_envs,
-    warn_if_within_noise,
-)
+from sb3_modec.evaluation.budget_derivation import derive_shared_budgets, warn_if_within_noise
+from sb3_modec.evaluation.constrained import calibrate_adaptive, evaluate_constrained, method_envs
 from sb3_modec.evaluation.methods import EvaluationMethod, Method
 from sb3_modec.evaluation.models import load_methods
 from sb3_modec.evaluation.report import MISSING, format_budget, format_flops
