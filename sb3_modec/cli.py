@@ -306,6 +306,7 @@ def compare(args: argparse.Namespace) -> None:
         max_failures=args.max_failures,
         command=args.command_line,
         train=not args.evaluate_only,
+        parallel_evaluation=not args.serial_evaluation,
     )
     print(run.report.read_text())
     print(f"Report and JSON written to {run.report.parent}")
@@ -454,6 +455,12 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
         "--evaluate-only",
         action="store_true",
         help="train nothing: evaluate the finished trials, report the others as not trained",
+    )
+    compare_parser.add_argument(
+        "--serial-evaluation",
+        action="store_true",
+        help="evaluate the seeds one after another in this process (default: as parallel Ray tasks when every "
+        "device is simulated; a measured device always runs in this process)",
     )
     compare_parser.set_defaults(func=compare)
 

@@ -6,18 +6,21 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
 
 pytest.importorskip("ray")
 
-import sb3_modec.compare.aggregate as aggregate_module
 import sb3_modec.compare.runner as runner_module
+import sb3_modec.compare.seed_evaluation as seed_evaluation
 from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
-from sb3_modec.compare.aggregate import aggregate, aggregate_table, evaluate_seeds, reference_wins, uncontested_rows
+from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins, uncontested_rows
+from sb3_modec.compare.seed_evaluation import evaluate_seeds
 from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, TrialOutcome, run_fields, trial_specs
 from sb3_modec.devices import load_device
 from sb3_modec.evaluation.episodes import EpisodeStats, UniformRandomPolicy, evaluate_episodes
+from sb3_modec.evaluation.report import compact_dict
 from sb3_modec.evaluation.results import NO_MODEL, CellResult, ConstrainedResults
 
 ZOO_CONFIGS = Path(__file__).parents[1] / "zoo_configs"
@@ -93,6 +96,32 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert "Command: `python -m sb3_modec compare tiny.yml`" in second.report.read_text()
     _, _, outcome = train_comparison(path, output, num_cpus=1, verbose=0)  # --train-only: nothing left to train
     assert outcome.trained == [] and len(outcome.finished) == 3
+
+
+@pytest.mark.timeout(900)
+def test_seeds_evaluated_as_parallel_ray_tasks_equal_the_drivers_evaluation(tmp_path):
+    """On simulated devices the seeds run as parallel Ray tasks, each calibrating its reference again on a fresh
+    device: every number equals the driver's evaluation, which reuses the calibrations the budgets came from."""
+    methods = {
+        "MoDeC": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY},
+        "random modules": {"algo": "modec", "config": str(ZOO_CONFIG), "hyperparams": TINY, "selector": "random"},
+        "D2NN": {"algo": "d2nn", "config": str(ZOO_CONFIGS / "d2nn.yml"), "hyperparams": TINY_D2NN, "targets": [16]},
+    }
+    path = write_experiment(tmp_path, seeds=[0, 1], methods=methods, devices=["orin", "nano"])
+    experiment, output, outcome = train_comparison(path, tmp_path / "out", num_cpus=2, verbose=0)
+    assert len(outcome.finished) == 4 and not outcome.failed
+    assert seed_evaluation.runs_in_parallel(experiment, True, 2) and not seed_evaluation.runs_in_parallel(experiment, True, 1)
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # as the tasks run
+    try:
+        serial = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False)
+    finally:
+        th.set_num_threads(threads)
+    parallel = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False, parallel=True, num_cpus=2)
+    assert sorted(serial) == sorted(parallel) == [0, 1]
+    for seed in (0, 1):
+        assert compact_dict(parallel[seed]) == compact_dict(serial[seed])
+    assert parallel[0].random_policy is not None and parallel[1].random_policy is None
 
 
 def test_evaluate_only_trains_nothing_and_reports_the_untrained_trials(tmp_path):
@@ -231,9 +260,9 @@ def fake_seed_calibrations(monkeypatch, ranges: dict[int, tuple[float, float]]) 
         adapter = SimpleNamespace(min_budget_ms=low, latency_range_ms=(0.9 * low, high))
         return {method.name: SimpleNamespace(adapter=adapter, samples=[(1, low), (16, high)]) for method in methods}
 
-    monkeypatch.setattr(aggregate_module, "load_models", methods)
-    monkeypatch.setattr(aggregate_module, "method_envs", lambda methods, env_id, env_kwargs: {})
-    monkeypatch.setattr(aggregate_module, "calibrate_adaptive", calibrate)
+    monkeypatch.setattr(seed_evaluation, "load_models", methods)
+    monkeypatch.setattr(seed_evaluation, "method_envs", lambda methods, env_id, env_kwargs: {})
+    monkeypatch.setattr(seed_evaluation, "calibrate_adaptive", calibrate)
     return calibrated
 
 
@@ -252,7 +281,7 @@ def test_budget_range_chooses_whose_calibration_derives_the_budgets(tmp_path, mo
         calls.append(([method.name for method in methods], [device.name for device in devices], kwargs))
         return synthetic_results(0, {1.0: (2, None, None)}, device=load_device("orin").label)
 
-    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    monkeypatch.setattr(seed_evaluation, "evaluate_constrained", fake_evaluate)
     evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
     assert calibrated == [(0, "orin", expected)]
     ((names, devices, kwargs),) = calls
@@ -274,7 +303,7 @@ def test_derived_budgets_afford_k1_on_every_seeds_calibration(tmp_path, monkeypa
         calls.append((seed, kwargs["budgets"], kwargs["check_feasible"], kwargs["calibrations"]["orin"]["MoDeC"]))
         return synthetic_results(seed, {1.5: (2, None, None)}, device=load_device("orin").label)
 
-    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    monkeypatch.setattr(seed_evaluation, "evaluate_constrained", fake_evaluate)
     per_seed = evaluate_seeds(experiment, {}, tmp_path, progress_bar=False)
     assert [seed for seed, _, _ in calibrated] == [0, 1, 2] and sorted(per_seed) == [0, 1, 2]
     assert [(seed, budgets, check) for seed, budgets, check, _ in calls] == [
@@ -298,10 +327,10 @@ def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budg
         successes = 2 if kwargs["env_kwargs"].get("goal_radius") is None else 1  # the second split: lower success
         return synthetic_results(0, {1.5: (successes, None, None), 2.0: (2, None, None)}, device=load_device("orin").label)
 
-    monkeypatch.setattr(aggregate_module, "evaluate_constrained", fake_evaluate)
+    monkeypatch.setattr(seed_evaluation, "evaluate_constrained", fake_evaluate)
     monkeypatch.setattr(runner_module, "train_comparison", lambda *args: (experiment, tmp_path / "out", TrialOutcome()))
     (tmp_path / "out").mkdir()
-    run = run_comparison(path, tmp_path / "out", verbose=0, command="compare tiny.yml")
+    run = run_comparison(path, tmp_path / "out", verbose=0, command="compare tiny.yml", parallel_evaluation=False)
     derived = {"orin": [1.5, 2.0]}
     assert calls == [
         ({"num_tasks": 4}, derived, True),  # seen: derived from both seeds' calibrations

@@ -1,44 +1,26 @@
-"""Evaluation of a comparison's trained models and aggregation over seeds, in the paper's table layout.
+"""Aggregation of a comparison's per-seed evaluations (:mod:`sb3_modec.compare.seed_evaluation`) over seeds, in the
+paper's table layout.
 
-Every seed's models are evaluated by :func:`sb3_modec.evaluation.evaluate_constrained` under the same devices,
-budgets, episodes and start states (the experiment's ``eval_seed``), each method calibrated on each device as
-``evaluate`` does it. The evaluation runs in the driver, one model at a time and not as parallel Ray tasks: a host
-device times real passes, and passes timed side by side on shared cores would measure each other.
-
-Derived budgets come from every seed's calibration of the experiment's reference method (``budget_range: all``: of
-every adaptive method, spanning their union, as ``evaluate --reference all`` does), measured before any cell runs:
-from the largest of the seeds' K = 1 needs to the largest calibrated latency of any seed (:func:`shared_budgets`).
-Every seed is evaluated on them, so that all seeds' cells line up, and every seed's reference can run at the lowest.
-An experiment with ``eval_splits`` (e.g. seen and unseen goals) evaluates every seed once per split, with the
-budgets of the first split, so that the splits' cells line up too.
-
-Aggregation: per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval
-of that mean (Student t over the seeds' success rates), FLOPs and violation rate are means over seeds. A cell that
-some seed could not run is not filled in with the other seeds' numbers: it shows why (``-``: the budget is below
-what K = 1 needs on that seed's calibration; ``no model``: no per-condition model of that seed fits the budget;
-``not trained``: the seed's trials of the method failed), with the seeds when only some of them are concerned.
+Per (device, budget, method), the success rate is the mean over seeds with a 95% confidence interval of that mean
+(Student t over the seeds' success rates), FLOPs and violation rate are means over seeds. A cell that some seed could
+not run is not filled in with the other seeds' numbers: it shows why (``-``: the budget is below what K = 1 needs on
+that seed's calibration; ``no model``: no per-condition model of that seed fits the budget; ``not trained``: the
+seed's trials of the method failed), with the seeds when only some of them are concerned.
 """
 
 from __future__ import annotations
 
 import math
-import shutil
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 from scipy import stats
 
-from sb3_modec.compare.experiment import Experiment, slug
-from sb3_modec.compare.trials import MODEL_FILE, TrialSpec
-from sb3_modec.devices import Device, load_device
-from sb3_modec.evaluation.budget_derivation import derive_shared_budgets, warn_if_within_noise
-from sb3_modec.evaluation.constrained import calibrate_adaptive, evaluate_constrained, method_envs
-from sb3_modec.evaluation.methods import EvaluationMethod, Method
-from sb3_modec.evaluation.models import load_methods
+from sb3_modec.compare.experiment import Experiment
 from sb3_modec.evaluation.report import MISSING, format_budget, format_flops
-from sb3_modec.evaluation.results import NO_MODEL, Calibration, ConstrainedResults
+from sb3_modec.evaluation.results import NO_MODEL, ConstrainedResults
 
 #: A cell a seed could not run because the method has no model of that seed (its trials failed)
 NOT_TRAINED = "not trained"
@@ -120,141 +102,6 @@ class AggregateCell:
             "untrained_seeds": self.untrained_seeds,
             "models": {str(seed): model for seed, model in self.models.items()},
         }
-
-
-def load_models(experiment: Experiment, finished: dict[str, TrialSpec], seed: int, output: Path) -> list[EvaluationMethod]:
-    """
-    The evaluation methods of one seed, each through :func:`~sb3_modec.evaluation.models.load_methods` (the
-    ``evaluate`` command's loader): a MoDeC model with the method's selector, a DS-Net / RL-AA model, and for a
-    per-condition method (D2NN, DRNet) the directory ``output/models/<method>/seed<seed>/`` of links to that seed's
-    per-target models (one :class:`~sb3_modec.evaluation.baseline_methods.PerConditionMethod`; the targets whose
-    trial failed are left out, so the cells only they would fit are ``no model``). A method with no finished model
-    for the seed is left out.
-    """
-    methods: list[EvaluationMethod] = []
-    for spec in experiment.methods:
-        models = {
-            training.target: Path(finished[name].folder) / MODEL_FILE
-            for training in spec.trainings
-            if (name := experiment.trial_name(training, seed)) in finished
-        }
-        if not models:
-            continue
-        if not spec.per_condition:
-            (loaded,) = load_methods(spec.name, str(models[None]), selectors=[spec.selector])
-            methods.append(replace(loaded, name=spec.name) if isinstance(loaded, Method) else loaded)
-            continue
-        folder = output / "models" / slug(spec.name) / f"seed{seed}"
-        if folder.exists():
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
-        for target, model in models.items():
-            (folder / f"target{target}.zip").symlink_to(model.resolve())
-        methods += load_methods(spec.name, str(folder))
-    return methods
-
-
-def evaluate_seeds(
-    experiment: Experiment,
-    finished: dict[str, TrialSpec],
-    output: Path,
-    progress_bar: bool = True,
-    env_kwargs: Optional[dict[str, Any]] = None,
-    budgets: Optional[dict[str, list[float]]] = None,
-) -> dict[int, Any]:
-    """
-    Evaluate every seed's models (see the module docstring); seeds whose reference model failed are left out.
-
-    :param experiment: The experiment
-    :param finished: The finished trials, by name
-    :param output: The comparison's output folder (the per-condition methods' model directories go there)
-    :param progress_bar: Show the evaluation's progress bars
-    :param env_kwargs: Kwargs of the evaluation env (default: the experiment's ``env_kwargs``; one split's with
-        ``eval_splits``)
-    :param budgets: Budgets (ms) by device name, derived for an earlier split (:func:`budgets_by_device`); default:
-        the experiment's, or derived from every seed's calibration (:func:`calibrate_references`)
-    :return: Seed -> :class:`~sb3_modec.evaluation.results.ConstrainedResults`
-    """
-    env_kwargs = experiment.env_kwargs if env_kwargs is None else env_kwargs
-    derive = budgets is None and experiment.budgets is None
-    chosen: Any = experiment.budgets if budgets is None else budgets
-    methods_by_seed = {}
-    for seed in experiment.seeds:
-        methods = load_models(experiment, finished, seed, output)
-        reference = [method for method in methods if method.name == experiment.reference]
-        if reference:
-            methods_by_seed[seed] = reference + [method for method in methods if method.name != experiment.reference]
-    prepared = {}
-    if derive and methods_by_seed:
-        prepared = {seed: calibrate_references(experiment, methods, env_kwargs) for seed, methods in methods_by_seed.items()}
-        chosen = shared_budgets(experiment, list(prepared.values()))
-    results: dict[int, ConstrainedResults] = {}
-    for seed, methods in methods_by_seed.items():
-        devices, calibrations = prepared.get(seed, (experiment.devices, None))
-        results[seed] = evaluate_constrained(
-            methods,
-            devices,
-            experiment.env,
-            budgets=chosen,
-            n_episodes=experiment.episodes,
-            num_budgets=experiment.num_budgets,
-            seed=experiment.eval_seed,
-            progress_bar=progress_bar,
-            env_kwargs=env_kwargs,
-            # every seed's reference meets budgets derived from every seed's calibration; another split's, not always
-            check_feasible=experiment.budgets is not None or derive,
-            random_reference=not results,  # the random-action floor does not depend on the models: once
-            calibrations=calibrations,
-        )
-    return results
-
-
-def calibrate_references(
-    experiment: Experiment, methods: list[EvaluationMethod], env_kwargs: Optional[dict[str, Any]]
-) -> tuple[list[Device], dict[str, dict[str, Calibration]]]:
-    """
-    One seed's calibrations of the methods that derive the budgets (the reference; every adaptive method with
-    ``budget_range: all``) on every device, as :func:`~sb3_modec.evaluation.evaluate_constrained` would measure them
-    first: the seed's evaluation reuses both the calibrations and the devices (a simulated device's jitter goes on
-    from where they left it).
-
-    Why before any cell: budgets derived from one seed's calibration need not fit another seed's. On the host a later
-    seed's calibration can come out slower than the first's at every K (the machine's speed moves), and then that
-    seed's K = 1 misses every budget. Derived from every seed's (:func:`shared_budgets`), the lowest budget affords
-    K = 1 on every seed's calibration, which its evaluation then uses.
-
-    :param experiment: The experiment
-    :param methods: The seed's methods
-    :param env_kwargs: Kwargs of the evaluation env
-    :return: The seed's devices, and device name -> method name -> calibration
-    """
-    derive = [m for m in methods if m.adaptive and (experiment.budget_range == "all" or m.name == experiment.reference)]
-    envs = method_envs(derive, experiment.env, env_kwargs)
-    devices = [load_device(spec, seed=experiment.eval_seed) for spec in experiment.devices]
-    calibrations = {device.name: calibrate_adaptive(derive, device, envs, seed=experiment.eval_seed) for device in devices}
-    return devices, calibrations
-
-
-def shared_budgets(
-    experiment: Experiment, prepared: list[tuple[list[Device], dict[str, dict[str, Calibration]]]]
-) -> dict[str, list[float]]:
-    """
-    Every device's ``num_budgets`` budgets over all seeds' calibrations (:func:`calibrate_references`), by device
-    name (:func:`~sb3_modec.evaluation.constrained.derive_shared_budgets`: a seed's calibrations are a group).
-    """
-    budgets = {}
-    for device in prepared[0][0]:
-        groups = [list(calibrations[device.name].values()) for _, calibrations in prepared]
-        adapters = [[calibration.adapter for calibration in group] for group in groups]
-        budgets[device.name] = derive_shared_budgets(adapters, experiment.num_budgets)  # type: ignore[arg-type]
-        warn_if_within_noise(budgets[device.name], [c.samples for group in groups for c in group], device.label)
-    return budgets
-
-
-def budgets_by_device(experiment: Experiment, results: ConstrainedResults) -> dict[str, list[float]]:
-    """An evaluation's budgets (ms) by device name, as an experiment's ``budgets`` gives them."""
-    names = {load_device(spec).label: load_device(spec).name for spec in experiment.devices}
-    return {names[label]: values for label, values in results.budgets.items()}
 
 
 def aggregate(experiment: Experiment, per_seed: dict[int, ConstrainedResults]) -> list[AggregateCell]:

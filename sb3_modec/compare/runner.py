@@ -17,16 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
 
-from sb3_modec.compare.aggregate import (
-    aggregate,
-    aggregate_table,
-    budgets_by_device,
-    evaluate_seeds,
-    plot_success,
-    reference_wins,
-    uncontested_rows,
-)
+from sb3_modec.compare.aggregate import aggregate, aggregate_table, plot_success, reference_wins, uncontested_rows
 from sb3_modec.compare.experiment import Experiment, load_experiment
+from sb3_modec.compare.seed_evaluation import budgets_by_device, evaluate_seeds, runs_in_parallel
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.report import compact_dict, random_policy_line, write_compact_json
@@ -88,6 +81,7 @@ def run_comparison(
     verbose: int = 1,
     command: Optional[str] = None,
     train: bool = True,
+    parallel_evaluation: bool = True,
 ) -> ComparisonRun:
     """
     Run a comparison (see the module docstring); the experiment file is checked before anything starts.
@@ -101,12 +95,17 @@ def run_comparison(
     :param command: The command line recorded in the report and the JSON (default: this process's ``sys.argv``)
     :param train: ``False``: evaluate the finished trials only, the others are reported as not trained (see
         :func:`train_comparison`)
+    :param parallel_evaluation: Evaluate the seeds as parallel Ray tasks (on the cluster with ``address``) when
+        every device is simulated; ``False``: in this process, one seed after another
+        (:mod:`sb3_modec.compare.seed_evaluation`)
     """
     command = shlex.join(sys.argv) if command is None else command
     experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose, train)
     start = time.perf_counter()
-    evaluations = evaluate_splits(experiment, outcome, folder, verbose > 0)
+    ray_settings = dict(parallel=parallel_evaluation, address=address, num_cpus=num_cpus)
+    evaluations = evaluate_splits(experiment, outcome, folder, verbose > 0, ray_settings)
     evaluation_s = time.perf_counter() - start
+    parallel = runs_in_parallel(experiment, parallel_evaluation, len(evaluations[0].per_seed) if evaluations else 0)
     results: dict[str, Any] = {
         "experiment": str(experiment_path),
         "command": command,
@@ -130,7 +129,7 @@ def run_comparison(
     results_path = folder / "results.json"
     write_compact_json(results, results_path)
     report_path = folder / "report.md"
-    report_path.write_text(_report(experiment, experiment_path, outcome, evaluations, evaluation_s, command))
+    report_path.write_text(_report(experiment, experiment_path, outcome, evaluations, evaluation_s, command, parallel))
     return ComparisonRun(experiment, outcome, report_path, results_path, evaluation_s)
 
 
@@ -156,17 +155,27 @@ class SplitEvaluation:
     random_policy: Optional[EpisodeStats]
 
 
-def evaluate_splits(experiment: Experiment, outcome: TrialOutcome, folder: Path, progress_bar: bool) -> list[SplitEvaluation]:
+def evaluate_splits(
+    experiment: Experiment,
+    outcome: TrialOutcome,
+    folder: Path,
+    progress_bar: bool,
+    ray_settings: Optional[dict[str, Any]] = None,
+) -> list[SplitEvaluation]:
     """
     Evaluate and aggregate every seed once per evaluation split (once without ``eval_splits``). Derived budgets come
     from the first split and are given to the others, so that a row is the same budget in every split's table.
+
+    :param ray_settings: ``parallel``, ``address`` and ``num_cpus`` of :func:`evaluate_seeds`
     """
     splits: dict[Optional[str], dict[str, Any]] = dict(experiment.eval_splits) or {None: {}}
     budgets = None
     evaluations = []
     for split, split_kwargs in splits.items():
         env_kwargs = {**experiment.env_kwargs, **split_kwargs}
-        per_seed = evaluate_seeds(experiment, outcome.finished, folder, progress_bar, env_kwargs, budgets)
+        per_seed = evaluate_seeds(
+            experiment, outcome.finished, folder, progress_bar, env_kwargs, budgets, **(ray_settings or {})
+        )
         if budgets is None and experiment.budgets is None and per_seed:
             budgets = budgets_by_device(experiment, next(iter(per_seed.values())))
         cells = aggregate(experiment, per_seed)
@@ -183,6 +192,7 @@ def _report(
     evaluations: list[SplitEvaluation],
     evaluation_s: float,
     command: str,
+    parallel: bool,
 ) -> str:
     """The Markdown report of a comparison."""
     evaluated = sorted({seed for evaluation in evaluations for seed in evaluation.per_seed})
@@ -195,7 +205,8 @@ def _report(
         f"{outcome.wall_s:.0f} s wall clock), {len(outcome.failed)} failed; {experiment.n_timesteps} env steps each, "
         f"seeds {experiment.seeds}.",
         f"- Evaluation: {experiment.episodes} episodes per cell and seed, start states from seed {experiment.eval_seed}, "
-        f"seeds evaluated {evaluated}, {evaluation_s:.0f} s wall clock"
+        f"seeds evaluated {evaluated}, {evaluation_s:.0f} s wall clock "
+        + ("(the seeds as parallel Ray tasks)" if parallel else "(in the driver, one seed after another)")
         + ("." if not experiment.eval_splits else f", once per split ({', '.join(experiment.eval_splits)})."),
         "- Budgets: "
         + (

@@ -188,6 +188,23 @@ def _tune_trainable(config: dict[str, Any]) -> None:
     tune.report({"wall_s": float(metrics["wall_s"]), "finished": 1})
 
 
+def start_ray(address: Optional[str], num_cpus: Optional[int], verbose: int) -> None:
+    """
+    Connect to the Ray cluster at ``address``, or start a local Ray with ``num_cpus`` CPUs (default: the machine's).
+
+    :param verbose: 0: the workers' output stays in their logs; 1: it is printed here too
+    """
+    import ray
+
+    ray.init(
+        address=address,
+        num_cpus=None if address else (num_cpus or os.cpu_count()),
+        include_dashboard=False,
+        log_to_driver=verbose > 0,
+        ignore_reinit_error=True,
+    )
+
+
 def train_trials(
     specs: list[TrialSpec],
     output: Path,
@@ -219,13 +236,7 @@ def train_trials(
     run_name = "train-" + hashlib.sha1(" ".join(sorted(spec.name for spec in pending)).encode()).hexdigest()[:8]
     storage = str((output / "ray").resolve())
     trainable = tune.with_resources(_tune_trainable, {"cpu": 1})
-    ray.init(
-        address=address,
-        num_cpus=None if address else (num_cpus or os.cpu_count()),
-        include_dashboard=False,
-        log_to_driver=verbose > 0,
-        ignore_reinit_error=True,
-    )
+    start_ray(address, num_cpus, verbose)
     try:
         run_path = os.path.join(storage, run_name)
         if tune.Tuner.can_restore(run_path):

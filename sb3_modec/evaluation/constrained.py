@@ -43,6 +43,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_modec.common.budgets import MovingBudget, parse_moving_budget
+from sb3_modec.common.seeding import seeded_torch
 from sb3_modec.common.wrappers import BudgetWrapper, make_modec_env
 from sb3_modec.devices import Device, load_device
 from sb3_modec.devices.adapter import DeviceAdapter
@@ -85,7 +86,8 @@ def run_cell(
     :param env: Env with MoDeC's Dict observation and N modules
     :param budget_ms: Time budget c in ms, or a moving budget (put into the observations)
     :param n_episodes: Number of episodes
-    :param seed: Seed of the first reset (the same for every cell, so cells compare on the same start states)
+    :param seed: Seed of the first reset (the same for every cell, so cells compare on the same start states) and of
+        torch's draws in the cell (the random selector's masks, :func:`~sb3_modec.common.seeding.seeded_torch`)
     :param adapter: The method's device adapter (``None``: K from the observation, i.e. N). A step whose budget is
         below its ``min_budget_ms`` runs K = 1 and counts as a violation. An
         :class:`~sb3_modec.devices.online_adapter.OnlineDeviceAdapter` is fed every step's latency (it is
@@ -94,7 +96,7 @@ def run_cell(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    with method.using(adapter, on_infeasible="min_k"):
+    with method.using(adapter, on_infeasible="min_k"), seeded_torch(seed):
         return _run_episodes(method, device, env, budget_ms, n_episodes, seed, adapter, progress)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_modec.common.seeding import seeded_torch
 from sb3_modec.common.wrappers import BudgetWrapper
 from sb3_modec.devices import Device, PassCost
 from sb3_modec.devices.adapter import DeviceAdapter
@@ -291,7 +292,8 @@ def calibrate_method(
     :param samples_per_k: Latency samples per K
     :param penalty: p of eq. 13
     :param safety_margin: ``None`` (default): measured spread; a number >= 0: a fixed margin instead
-    :param seed: Seed of the calibration episodes' first reset
+    :param seed: Seed of the calibration episodes' first reset and of torch's draws in them (the random selector's
+        masks, :func:`~sb3_modec.common.seeding.seeded_torch`)
     :param quantile: The latency percentile the adapter targets (the violation rate aimed at is ``1 - quantile``;
         ``None``: the device's default, :func:`default_quantile`)
     :param min_seconds: Sample for at least this many seconds (``None``: the default above; 0: ``samples_per_k``
@@ -300,15 +302,21 @@ def calibrate_method(
     if min_seconds is None:
         min_seconds = 0.0 if device.simulated else DEFAULT_MEASURED_SECONDS
     quantile = default_quantile(device, quantile)
-    if getattr(device, "runs_runtime", False):  # export on the states the policy visits
-        from sb3_modec.evaluation.runtime_pass import EXPORT_STATES, policy_runtime, prepare_baseline_runtime, runtime_settings
+    with seeded_torch(seed):
+        if getattr(device, "runs_runtime", False):  # export on the states the policy visits
+            from sb3_modec.evaluation.runtime_pass import (
+                EXPORT_STATES,
+                policy_runtime,
+                prepare_baseline_runtime,
+                runtime_settings,
+            )
 
-        with method.using():
-            export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
-        prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
-        settings = runtime_settings(device)
-        prepare_runtime(method.policy, settings["threads"], export_states, backend=settings["backend"])
-    samples, num_states = episode_latency_samples(method, device, env, samples_per_k, seed, min_seconds, quantile=quantile)
+            with method.using():
+                export_states = rollout_states(method.policy, env, EXPORT_STATES, seed + 1)
+            prepare_runtime = policy_runtime if isinstance(method, Method) else prepare_baseline_runtime
+            settings = runtime_settings(device)
+            prepare_runtime(method.policy, settings["threads"], export_states, backend=settings["backend"])
+        samples, num_states = episode_latency_samples(method, device, env, samples_per_k, seed, min_seconds, quantile=quantile)
     adapter, targets = fit_percentile_adapter(
         samples, method.total_modules, quantile, penalty=penalty, safety_margin=safety_margin, device_name=device.label
     )
