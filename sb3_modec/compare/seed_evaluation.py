@@ -247,7 +247,7 @@ def shared_budgets(
 ) -> dict[str, list[float]]:
     """
     Every device's ``num_budgets`` budgets over all seeds' calibrations (:func:`calibrate_references`), by device
-    name (:func:`~sb3_modec.evaluation.constrained.derive_shared_budgets`: a seed's calibrations are a group).
+    name (:func:`~sb3_modec.evaluation.budget_derivation.derive_shared_budgets`: a seed's calibrations are a group).
     """
     budgets = {}
     for device in prepared[0][0]:
