@@ -16,7 +16,7 @@ from sb3_modec.envs import ToyReachEnv
 from sb3_modec.evaluation import Method, evaluate_constrained, modec_methods, run_cell
 from sb3_modec.evaluation.budget_derivation import derive_budgets, derive_shared_budgets, warn_if_within_noise
 from sb3_modec.evaluation.episodes import random_policy_episodes
-from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass
+from sb3_modec.evaluation.methods import EVAL_PENALTY, EVAL_SAMPLES_PER_K, PolicyPass, calibrate_method
 from sb3_modec.evaluation.report import markdown_table, random_policy_line, write_report
 
 ENV_ID = "sb3_modec/ToyReach-v0"
@@ -255,18 +255,42 @@ def test_budget_below_minimum(model):
     assert results.cell("orin (simulated)", 5.0, "MoDeC").violations == 0
     # a budget only some methods can meet: the others get an empty ("-") cell
     methods = modec_methods(model.policy, selectors=["random", "ims"])
-    th.manual_seed(0)  # the random modules' masks come from torch's RNG: both calls calibrate on the same draws
     results = evaluate_constrained(methods, [KernelDevice()], **kwargs)
     minima = {c.method: c.adapter.min_budget_ms for c in results.calibrations}
     cheap, dear = sorted(minima, key=minima.get)
     assert minima[cheap] < minima[dear]
     budget = round((minima[cheap] + minima[dear]) / 2, 4)
-    th.manual_seed(0)
     results = evaluate_constrained(methods, [KernelDevice()], budgets=[budget], **kwargs)
     assert results.cell("kernels (simulated)", budget, cheap).episodes is not None
     skipped = results.cell("kernels (simulated)", budget, dear)
     assert skipped.episodes is None and not skipped.feasible and skipped.to_dict()["success_rate"] is None
     assert "| - | - | - |" in markdown_table(results)
+
+
+def test_random_modules_cells_do_not_depend_on_what_drew_from_torchs_rng_before(model):
+    """Calibrations and cells seed torch's draws (the random selector's masks come from its global RNG): the same
+    seed gives the same numbers whatever drew from that RNG before, and the caller's RNG state is left as it was."""
+    method = Method("random", model.policy, "random")
+    env = make_modec_env(ENV_ID, max_episode_steps=20)
+    obs = model.policy.obs_to_tensor(env.reset(seed=0)[0])[0]
+    obs["budget"][0, 0] = 4
+    masks = []
+    with method.using():
+        for torch_seed in (1, 2):
+            th.manual_seed(torch_seed)
+            masks.append(method.policy.select_mask(obs))
+    assert not th.equal(*masks)  # unseeded, the masks follow the global RNG
+    runs = []
+    for torch_seed in (1, 2):
+        th.manual_seed(torch_seed)
+        state = th.get_rng_state()
+        calibration = calibrate_method(method, LinearDevice(0), env, seed=0)
+        budget = float(np.mean([calibration.adapter.min_budget_ms, calibration.adapter.latency_range_ms[1]]))
+        cell = run_cell(method, LinearDevice(0), env, budget, 4, seed=0, adapter=calibration.adapter)
+        assert th.equal(th.get_rng_state(), state)
+        assert 1 < cell.mean_k < 16
+        runs.append((calibration.samples, cell.episodes.returns.tolist(), cell.mean_latency_ms))
+    assert runs[0] == runs[1]
 
 
 def test_ci_half_width_shrinks_with_episodes(model):
