@@ -13,6 +13,7 @@ pytest.importorskip("ray")
 
 import sb3_modec.compare.runner as runner_module
 import sb3_modec.compare.seed_evaluation as seed_evaluation
+from sb3_modec.cli import main
 from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins, uncontested_rows
@@ -347,6 +348,26 @@ def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budg
     assert "## Table: seen (env kwargs {'num_tasks': 4})" in report and "## Table: unseen" in report
     assert "once per split (seen, unseen)" in report
     assert (tmp_path / "out" / "success_vs_budget_orin__simulated__unseen.png").exists()
+
+
+@pytest.mark.parametrize("flags, parallel", [([], True), (["--serial-evaluation"], False)])
+def test_compare_cli_evaluates_seeds_in_parallel_unless_asked_not_to(tmp_path, monkeypatch, capsys, flags, parallel):
+    """``compare`` passes ``--serial-evaluation`` (and ``--evaluate-only``) on to :func:`run_comparison`."""
+    import sb3_modec.compare as compare_package
+
+    calls = []
+    report = tmp_path / "report.md"
+    report.write_text("the report")
+
+    def fake_run(path, output, **kwargs):
+        calls.append(kwargs)
+        return SimpleNamespace(report=report, trials=TrialOutcome())
+
+    monkeypatch.setattr(compare_package, "run_comparison", fake_run)
+    main(["compare", str(write_experiment(tmp_path)), "--evaluate-only", *flags])
+    ((kwargs,),) = [calls]
+    assert kwargs["parallel_evaluation"] is parallel and kwargs["train"] is False
+    assert "the report" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "experiments").glob("*.yml")), ids=lambda path: path.name)
