@@ -262,6 +262,7 @@ def fake_seed_calibrations(monkeypatch, ranges: dict[int, tuple[float, float]]) 
         return {method.name: SimpleNamespace(adapter=adapter, samples=[(1, low), (16, high)]) for method in methods}
 
     monkeypatch.setattr(seed_evaluation, "load_models", methods)
+    monkeypatch.setattr(seed_evaluation, "has_reference_model", lambda experiment, finished, seed: True)
     monkeypatch.setattr(seed_evaluation, "method_envs", lambda methods, env_id, env_kwargs: {})
     monkeypatch.setattr(seed_evaluation, "calibrate_adaptive", calibrate)
     return calibrated
@@ -311,6 +312,23 @@ def test_derived_budgets_afford_k1_on_every_seeds_calibration(tmp_path, monkeypa
         (seed, {"orin": [1.5, 3.5]}, True) for seed in (0, 1, 2)
     ]
     assert [calibration.adapter.min_budget_ms for *_, calibration in calls] == [1.0, 1.5, 1.2]
+
+
+def test_parallel_evaluation_with_given_budgets_loads_no_model_in_the_driver(tmp_path, monkeypatch):
+    """With budgets given and every device simulated, the Ray tasks load their seeds' models and the driver loads
+    none; a seed is evaluated when a trial of its reference finished (here seed 1's did not: it is left out)."""
+    experiment = load_experiment(write_experiment(tmp_path, seeds=[0, 1, 2], budgets=[1.0, 2.0]))
+    reference = experiment.methods[0]
+    finished = {experiment.trial_name(training, seed): None for training in reference.trainings for seed in (0, 2)}
+    loaded, tasks = [], []
+    monkeypatch.setattr(seed_evaluation, "load_models", lambda *args: loaded.append(args) or [])
+    monkeypatch.setattr(
+        seed_evaluation,
+        "_evaluate_in_ray",
+        lambda experiment, finished, output, seeds, first, *args: tasks.append((seeds, first)),
+    )
+    evaluate_seeds(experiment, finished, tmp_path, progress_bar=False, parallel=True)
+    assert not loaded and tasks == [([0, 2], 0)]
 
 
 def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budgets(tmp_path, monkeypatch):

@@ -73,10 +73,15 @@ def load_models(experiment: Experiment, finished: dict[str, TrialSpec], seed: in
 
 
 def seed_methods(experiment: Experiment, finished: dict[str, TrialSpec], seed: int, output: Path) -> list[EvaluationMethod]:
-    """One seed's methods (:func:`load_models`), the reference first; none when the seed has no reference model."""
+    """One seed's methods (:func:`load_models`), the reference first."""
     methods = load_models(experiment, finished, seed, output)
-    reference = [method for method in methods if method.name == experiment.reference]
-    return reference + [method for method in methods if method.name != experiment.reference] if reference else []
+    return sorted(methods, key=lambda method: method.name != experiment.reference)
+
+
+def has_reference_model(experiment: Experiment, finished: dict[str, TrialSpec], seed: int) -> bool:
+    """Whether a trial of the seed's reference method has finished, so that :func:`load_models` would load it."""
+    (reference,) = [spec for spec in experiment.methods if spec.name == experiment.reference]
+    return any(experiment.trial_name(training, seed) in finished for training in reference.trainings)
 
 
 def runs_in_parallel(experiment: Experiment, parallel: bool, num_seeds: int) -> bool:
@@ -114,20 +119,19 @@ def evaluate_seeds(
     env_kwargs = experiment.env_kwargs if env_kwargs is None else env_kwargs
     derive = budgets is None and experiment.budgets is None
     chosen: Any = experiment.budgets if budgets is None else budgets
-    methods_by_seed = {
-        seed: methods for seed in experiment.seeds if (methods := seed_methods(experiment, finished, seed, output))
-    }
+    seeds = [seed for seed in experiment.seeds if has_reference_model(experiment, finished, seed)]
+    in_ray = runs_in_parallel(experiment, parallel, len(seeds))
+    # the driver loads a seed's models to derive the budgets, or to evaluate it; a Ray task loads its seed's own
+    methods_by_seed = {seed: seed_methods(experiment, finished, seed, output) for seed in seeds if derive or not in_ray}
     prepared = {}
-    if derive and methods_by_seed:
+    if derive and seeds:
         prepared = {seed: calibrate_references(experiment, methods, env_kwargs) for seed, methods in methods_by_seed.items()}
         chosen = shared_budgets(experiment, list(prepared.values()))
     # every seed's reference meets budgets derived from every seed's calibration; another split's, not always
     settings = dict(env_kwargs=env_kwargs, budgets=chosen, check_feasible=experiment.budgets is not None or derive)
-    first = next(iter(methods_by_seed), None)  # the random-action floor does not depend on the models: once
-    if runs_in_parallel(experiment, parallel, len(methods_by_seed)):
-        return _evaluate_in_ray(
-            experiment, finished, output, list(methods_by_seed), first, settings, progress_bar, address, num_cpus
-        )
+    first = next(iter(seeds), None)  # the random-action floor does not depend on the models: once
+    if in_ray:
+        return _evaluate_in_ray(experiment, finished, output, seeds, first, settings, progress_bar, address, num_cpus)
     results = {}
     for seed, methods in methods_by_seed.items():
         devices, calibrations = prepared.get(seed, (experiment.devices, None))
