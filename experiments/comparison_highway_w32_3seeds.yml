@@ -5,8 +5,9 @@
 #
 # The methods and widths of comparison_highway_w32.yml (one seed, 40000 steps; see its header for why 32 wide and
 # each method's multiply-adds), at fewer steps: every method trains 25000 env steps (MoDeC 17500 / 5000 / 2500, the
-# same 70 / 20 / 10 split), 2 trials at a time. Sized for about 90 minutes from that page's fast-VM trial times; on
-# a VM at half that speed the 15 trials take about 3 hours of both cores (a rerun continues from the finished ones).
+# same 70 / 20 / 10 split), 2 trials at a time. Sized for about 90 minutes from that page's fast-VM trial times; the
+# 15 trials took about 5 hours of both cores on the slower VM of the results page (a rerun continues from the
+# finished ones).
 # One simulated board (orin), 3 budgets derived from MoDeC's calibration, 30 episodes (6 per scenario) per cell and
 # seed. Results: docs/results/comparison_highway_w32_3seeds.md.
 env: sb3_modec/HighwaySuite-v0
