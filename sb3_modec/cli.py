@@ -307,6 +307,7 @@ def compare(args: argparse.Namespace) -> None:
         command=args.command_line,
         train=not args.evaluate_only,
         parallel_evaluation=not args.serial_evaluation,
+        fresh_evaluation=args.fresh_evaluation,
     )
     print(run.report.read_text())
     print(f"Report and JSON written to {run.report.parent}")
@@ -461,6 +462,12 @@ def main(argv: Union[Sequence[str], None] = None) -> None:
         action="store_true",
         help="evaluate the seeds one after another in this process (default: as parallel Ray tasks when every "
         "device is simulated; a measured device always runs in this process)",
+    )
+    compare_parser.add_argument(
+        "--fresh-evaluation",
+        action="store_true",
+        help="evaluate every seed again (default: a seed whose results an earlier run kept in OUTPUT/evaluations/ "
+        "is reused when its code, models, budgets and settings are the same)",
     )
     compare_parser.set_defaults(func=compare)
 

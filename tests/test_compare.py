@@ -18,6 +18,7 @@ from sb3_modec.common.wrappers import make_modec_env
 from sb3_modec.compare import load_experiment, run_comparison, train_comparison
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, reference_wins, uncontested_rows
 from sb3_modec.compare.seed_evaluation import evaluate_seeds
+from sb3_modec.compare.seed_store import SeedStore
 from sb3_modec.compare.trials import METRICS_FILE, MODEL_FILE, TrialOutcome, run_fields, trial_specs
 from sb3_modec.devices import load_device
 from sb3_modec.evaluation.episodes import EpisodeStats, UniformRandomPolicy, evaluate_episodes
@@ -75,6 +76,7 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert len(results["aggregated"]) == 2 * 3  # 2 budgets x 3 methods on one device
     assert set(results["per_seed"]) == {"0"}
     assert list(output.glob("success_vs_budget_*.png"))
+    assert results["reused_seeds"] == [] and (output / "evaluations" / "all" / "seed0.pkl").is_file()
     # the random-action floor: the cells' episode count, reproducible from the evaluation seed
     env = make_modec_env("sb3_modec/ToyReach-v0")
     expected = evaluate_episodes(UniformRandomPolicy(env.action_space, seed=0), env, 2, seed=0)
@@ -93,6 +95,8 @@ def test_tiny_comparison_end_to_end_then_rerun_skips_training(tmp_path):
     assert second.trials.trained == [] and sorted(second.trials.finished) == sorted(first.trials.finished)
     rerun = json.loads(second.results.read_text())
     assert rerun["aggregated"] == results["aggregated"]
+    assert rerun["reused_seeds"] == [0]  # nothing it depends on changed: the kept results of seed 0
+    assert "the results of seeds [0] are those an earlier invocation kept" in second.report.read_text()
     assert rerun["command"] == "python -m sb3_modec compare tiny.yml"
     assert "Command: `python -m sb3_modec compare tiny.yml`" in second.report.read_text()
     _, _, outcome = train_comparison(path, output, num_cpus=1, verbose=0)  # --train-only: nothing left to train
@@ -118,11 +122,19 @@ def test_seeds_evaluated_as_parallel_ray_tasks_equal_the_drivers_evaluation(tmp_
         serial = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False)
     finally:
         th.set_num_threads(threads)
-    parallel = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False, parallel=True, num_cpus=2)
+    kept = SeedStore(tmp_path / "kept")
+    parallel = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False, parallel=True, num_cpus=2, store=kept)
     assert sorted(serial) == sorted(parallel) == [0, 1]
     for seed in (0, 1):
         assert compact_dict(parallel[seed]) == compact_dict(serial[seed])
     assert parallel[0].random_policy is not None and parallel[1].random_policy is None
+    # each task's results were kept as it finished: a rerun reuses both seeds and starts no task
+    store = SeedStore(tmp_path / "kept")
+    again = evaluate_seeds(experiment, outcome.finished, output, progress_bar=False, parallel=True, num_cpus=2, store=store)
+    assert kept.reused == [] and store.reused == [0, 1]
+    assert {seed: compact_dict(results) for seed, results in again.items()} == {
+        seed: compact_dict(results) for seed, results in parallel.items()
+    }
 
 
 def test_evaluate_only_trains_nothing_and_reports_the_untrained_trials(tmp_path):
@@ -325,10 +337,64 @@ def test_parallel_evaluation_with_given_budgets_loads_no_model_in_the_driver(tmp
     monkeypatch.setattr(
         seed_evaluation,
         "_evaluate_in_ray",
-        lambda experiment, finished, output, seeds, first, *args: tasks.append((seeds, first)),
+        lambda experiment, finished, output, seeds, first, *args, **kwargs: (
+            tasks.append((seeds, first)) or dict.fromkeys(seeds)
+        ),
     )
     evaluate_seeds(experiment, finished, tmp_path, progress_bar=False, parallel=True)
     assert not loaded and tasks == [([0, 2], 0)]
+
+
+def test_kept_seed_results_are_reused_only_while_nothing_they_depend_on_changed(tmp_path, monkeypatch):
+    """Each seed's results are kept as it finishes. A later evaluation reuses a seed whose code, models, budgets and
+    settings are the same; it evaluates again a seed whose model changed, every seed under other budgets, every seed
+    with ``fresh``, and, with a warning, a seed whose kept file cannot be read."""
+    experiment = load_experiment(write_experiment(tmp_path, seeds=[0, 1]))
+    specs = trial_specs(experiment, tmp_path / "out")
+    for spec in specs:
+        Path(spec.folder).mkdir(parents=True)
+        (Path(spec.folder) / MODEL_FILE).write_bytes(spec.name.encode())
+    finished = {spec.name: spec for spec in specs}
+    fake_seed_calibrations(monkeypatch, {0: (1.0, 2.0), 1: (1.2, 2.0)})
+    evaluated = []
+
+    def fake_evaluate(methods, devices, env_id, **kwargs):  # a new evaluation's numbers differ from the one before
+        evaluated.append(methods[0].seed)
+        return synthetic_results(methods[0].seed, {1.2: (len(evaluated) % 3, None, None)}, device=load_device("orin").label)
+
+    monkeypatch.setattr(seed_evaluation, "evaluate_constrained", fake_evaluate)
+    kept = tmp_path / "kept"
+
+    def evaluate(**kwargs):
+        store = SeedStore(kept, fresh=kwargs.pop("fresh", False))
+        results = evaluate_seeds(experiment, finished, tmp_path, progress_bar=False, store=store, **kwargs)
+        return {seed: compact_dict(seed_results) for seed, seed_results in results.items()}, store.reused
+
+    first, reused = evaluate()
+    assert (
+        evaluated == [0, 1]
+        and reused == []
+        and sorted(path.name for path in kept.iterdir())
+        == [
+            "seed0.json",
+            "seed0.pkl",
+            "seed1.json",
+            "seed1.pkl",
+        ]
+    )
+    again, reused = evaluate()
+    assert evaluated == [0, 1] and reused == [0, 1] and again == first
+    (Path(finished[experiment.trial_name(experiment.methods[0].trainings[0], 1)].folder) / MODEL_FILE).write_bytes(b"new")
+    changed, reused = evaluate()
+    assert evaluated == [0, 1, 1] and reused == [0] and changed[0] == first[0] and changed[1] != first[1]
+    evaluate(budgets={"orin": [1.2, 1.5]})
+    assert evaluated == [0, 1, 1, 0, 1]
+    evaluate(fresh=True)
+    assert evaluated == [0, 1, 1, 0, 1, 0, 1]
+    (kept / "seed0.pkl").write_bytes(b"not a pickle")
+    with pytest.warns(UserWarning, match="kept results of seed 0 .* cannot be read"):
+        _, reused = evaluate()
+    assert evaluated == [0, 1, 1, 0, 1, 0, 1, 0] and reused == [1]
 
 
 def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budgets(tmp_path, monkeypatch):
@@ -368,9 +434,13 @@ def test_eval_splits_evaluate_every_seed_once_per_split_on_the_first_splits_budg
     assert (tmp_path / "out" / "success_vs_budget_orin__simulated__unseen.png").exists()
 
 
-@pytest.mark.parametrize("flags, parallel", [([], True), (["--serial-evaluation"], False)])
-def test_compare_cli_evaluates_seeds_in_parallel_unless_asked_not_to(tmp_path, monkeypatch, capsys, flags, parallel):
-    """``compare`` passes ``--serial-evaluation`` (and ``--evaluate-only``) on to :func:`run_comparison`."""
+@pytest.mark.parametrize(
+    "flags, parallel, fresh",
+    [([], True, False), (["--serial-evaluation"], False, False), (["--fresh-evaluation"], True, True)],
+)
+def test_compare_cli_evaluates_seeds_in_parallel_unless_asked_not_to(tmp_path, monkeypatch, capsys, flags, parallel, fresh):
+    """``compare`` passes ``--serial-evaluation``, ``--fresh-evaluation`` and ``--evaluate-only`` on to
+    :func:`run_comparison`."""
     import sb3_modec.compare as compare_package
 
     calls = []
@@ -384,7 +454,7 @@ def test_compare_cli_evaluates_seeds_in_parallel_unless_asked_not_to(tmp_path, m
     monkeypatch.setattr(compare_package, "run_comparison", fake_run)
     main(["compare", str(write_experiment(tmp_path)), "--evaluate-only", *flags])
     ((kwargs,),) = [calls]
-    assert kwargs["parallel_evaluation"] is parallel and kwargs["train"] is False
+    assert kwargs["parallel_evaluation"] is parallel and kwargs["fresh_evaluation"] is fresh and kwargs["train"] is False
     assert "the report" in capsys.readouterr().out
 
 

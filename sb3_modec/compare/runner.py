@@ -4,8 +4,10 @@ Writes to the output folder: ``report.md`` (the command, the trials, the wall-cl
 in which rows the reference method beats every other method), ``results.json`` (every per-seed number, the
 aggregated cells and the trials; per split with ``eval_splits``), one ``success_vs_budget_<device>.png`` per device
 (and split), ``trials/`` and
-``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads), and ``models/`` (per seed,
-a directory of links to a per-condition method's per-target models, as ``evaluate --model NAME=DIR`` takes them).
+``ray/`` (the trials' models and Tune's run state, which a rerun or a resume reads), ``evaluations/`` (each
+seed's results as it finished, which a rerun reuses where nothing they depend on changed:
+:mod:`sb3_modec.compare.seed_store`), and ``models/`` (per seed, a directory of links to a per-condition method's
+per-target models, as ``evaluate --model NAME=DIR`` takes them).
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ from pathlib import Path
 from typing import Any, Optional, Union
 
 from sb3_modec.compare.aggregate import aggregate, aggregate_table, plot_success, reference_wins, uncontested_rows
-from sb3_modec.compare.experiment import Experiment, load_experiment
+from sb3_modec.compare.experiment import Experiment, load_experiment, slug
 from sb3_modec.compare.seed_evaluation import budgets_by_device, evaluate_seeds, runs_in_parallel
+from sb3_modec.compare.seed_store import SeedStore
 from sb3_modec.compare.trials import TrialOutcome, train_trials, trial_specs
 from sb3_modec.evaluation.episodes import EpisodeStats
 from sb3_modec.evaluation.report import compact_dict, random_policy_line, write_compact_json
@@ -82,6 +85,7 @@ def run_comparison(
     command: Optional[str] = None,
     train: bool = True,
     parallel_evaluation: bool = True,
+    fresh_evaluation: bool = False,
 ) -> ComparisonRun:
     """
     Run a comparison (see the module docstring); the experiment file is checked before anything starts.
@@ -98,14 +102,16 @@ def run_comparison(
     :param parallel_evaluation: Evaluate the seeds as parallel Ray tasks (on the cluster with ``address``) when
         every device is simulated; ``False``: in this process, one seed after another
         (:mod:`sb3_modec.compare.seed_evaluation`)
+    :param fresh_evaluation: Evaluate every seed again, even those whose kept results match (``evaluations/``)
     """
     command = shlex.join(sys.argv) if command is None else command
     experiment, folder, outcome = train_comparison(experiment_path, output, address, num_cpus, max_failures, verbose, train)
     start = time.perf_counter()
     ray_settings = dict(parallel=parallel_evaluation, address=address, num_cpus=num_cpus)
-    evaluations = evaluate_splits(experiment, outcome, folder, verbose > 0, ray_settings)
+    evaluations = evaluate_splits(experiment, outcome, folder, verbose > 0, ray_settings, fresh_evaluation)
     evaluation_s = time.perf_counter() - start
-    parallel = runs_in_parallel(experiment, parallel_evaluation, len(evaluations[0].per_seed) if evaluations else 0)
+    evaluated_now = len(evaluations[0].per_seed) - len(evaluations[0].reused) if evaluations else 0
+    parallel = runs_in_parallel(experiment, parallel_evaluation, evaluated_now)
     results: dict[str, Any] = {
         "experiment": str(experiment_path),
         "command": command,
@@ -118,6 +124,7 @@ def run_comparison(
     }
     for evaluation in evaluations:
         numbers = {
+            "reused_seeds": evaluation.reused,
             "random_policy": None if evaluation.random_policy is None else evaluation.random_policy.to_dict(),
             "aggregated": [cell.to_dict() for cell in evaluation.cells],
             "per_seed": {str(seed): compact_dict(seed_results) for seed, seed_results in evaluation.per_seed.items()},
@@ -145,6 +152,7 @@ class SplitEvaluation:
     :param plots: The success-vs-budget plots
     :param random_policy: Uniform random actions over a cell's episodes (the first seed's evaluation ran them; they do
         not depend on the models), ``None`` when no seed was evaluated
+    :param reused: The seeds whose results an earlier invocation kept (:mod:`sb3_modec.compare.seed_store`)
     """
 
     split: Optional[str]
@@ -153,6 +161,7 @@ class SplitEvaluation:
     cells: list
     plots: list[Path]
     random_policy: Optional[EpisodeStats]
+    reused: list[int]
 
 
 def evaluate_splits(
@@ -161,27 +170,30 @@ def evaluate_splits(
     folder: Path,
     progress_bar: bool,
     ray_settings: Optional[dict[str, Any]] = None,
+    fresh: bool = False,
 ) -> list[SplitEvaluation]:
     """
     Evaluate and aggregate every seed once per evaluation split (once without ``eval_splits``). Derived budgets come
     from the first split and are given to the others, so that a row is the same budget in every split's table.
 
     :param ray_settings: ``parallel``, ``address`` and ``num_cpus`` of :func:`evaluate_seeds`
+    :param fresh: Reuse no kept seed results (each split keeps its own in ``folder/evaluations/<split>``)
     """
     splits: dict[Optional[str], dict[str, Any]] = dict(experiment.eval_splits) or {None: {}}
     budgets = None
     evaluations = []
     for split, split_kwargs in splits.items():
         env_kwargs = {**experiment.env_kwargs, **split_kwargs}
+        store = SeedStore(folder / "evaluations" / ("all" if split is None else slug(split)), fresh)
         per_seed = evaluate_seeds(
-            experiment, outcome.finished, folder, progress_bar, env_kwargs, budgets, **(ray_settings or {})
+            experiment, outcome.finished, folder, progress_bar, env_kwargs, budgets, **(ray_settings or {}), store=store
         )
         if budgets is None and experiment.budgets is None and per_seed:
             budgets = budgets_by_device(experiment, next(iter(per_seed.values())))
         cells = aggregate(experiment, per_seed)
         plots = plot_success(experiment, cells, folder, split) if cells else []
         random_policy = next(iter(per_seed.values())).random_policy if per_seed else None
-        evaluations.append(SplitEvaluation(split, env_kwargs, per_seed, cells, plots, random_policy))
+        evaluations.append(SplitEvaluation(split, env_kwargs, per_seed, cells, plots, random_policy, sorted(store.reused)))
     return evaluations
 
 
@@ -196,6 +208,13 @@ def _report(
 ) -> str:
     """The Markdown report of a comparison."""
     evaluated = sorted({seed for evaluation in evaluations for seed in evaluation.per_seed})
+    reused = sorted({seed for evaluation in evaluations for seed in evaluation.reused})
+    how = "(the seeds as parallel Ray tasks)" if parallel else "(in the driver, one seed after another)"
+    if reused:
+        how += (
+            f"; the results of seeds {reused} are those an earlier invocation kept in `evaluations/` (the same code,"
+            " models, budgets and settings; `--fresh-evaluation` evaluates them again)"
+        )
     lines = [
         f"# Comparison `{experiment.name}` on {experiment.env}",
         "",
@@ -205,8 +224,7 @@ def _report(
         f"{outcome.wall_s:.0f} s wall clock), {len(outcome.failed)} failed; {experiment.n_timesteps} env steps each, "
         f"seeds {experiment.seeds}.",
         f"- Evaluation: {experiment.episodes} episodes per cell and seed, start states from seed {experiment.eval_seed}, "
-        f"seeds evaluated {evaluated}, {evaluation_s:.0f} s wall clock "
-        + ("(the seeds as parallel Ray tasks)" if parallel else "(in the driver, one seed after another)")
+        f"seeds evaluated {evaluated}, {evaluation_s:.0f} s wall clock {how}"
         + ("." if not experiment.eval_splits else f", once per split ({', '.join(experiment.eval_splits)})."),
         "- Budgets: "
         + (

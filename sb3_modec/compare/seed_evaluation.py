@@ -20,17 +20,22 @@ Where the seeds run:
   its seed's models and evaluates them with the shared budgets. It calibrates its reference again on a fresh device
   of the same seed: a simulated device's calibration is a function of that seed, so the task's equals the one the
   budgets came from, and its cells equal the driver's (a test checks this).
+
+Given a :class:`~sb3_modec.compare.seed_store.SeedStore`, each seed's results are kept as soon as the seed is done,
+and a seed whose kept results match (same code, models, budgets and settings) is not evaluated again: an
+interrupted evaluation goes on from the seeds it finished.
 """
 
 from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional
 
 from sb3_modec.compare.experiment import Experiment, slug
+from sb3_modec.compare.seed_store import SeedStore, seed_fingerprint
 from sb3_modec.compare.trials import MODEL_FILE, TrialSpec, start_ray
 from sb3_modec.devices import Device, load_device
 from sb3_modec.evaluation.budget_derivation import derive_shared_budgets, warn_if_within_noise
@@ -99,6 +104,7 @@ def evaluate_seeds(
     parallel: bool = False,
     address: Optional[str] = None,
     num_cpus: Optional[int] = None,
+    store: Optional[SeedStore] = None,
 ) -> dict[int, ConstrainedResults]:
     """
     Evaluate every seed's models (see the module docstring); seeds whose reference model failed are left out.
@@ -114,15 +120,17 @@ def evaluate_seeds(
     :param parallel: Run the seeds as parallel Ray tasks when every device is simulated (:func:`runs_in_parallel`)
     :param address: Address of an existing Ray cluster for the parallel tasks (``None``: a local Ray)
     :param num_cpus: CPUs of a local Ray (default: the machine's cores)
+    :param store: Where each seed's results are kept as it finishes, and taken from when their fingerprint matches
+        (:mod:`sb3_modec.compare.seed_store`; the budgets are derived first, as they are part of it); ``None``: keep
+        nothing
     :return: Seed -> its results
     """
     env_kwargs = experiment.env_kwargs if env_kwargs is None else env_kwargs
     derive = budgets is None and experiment.budgets is None
     chosen: Any = experiment.budgets if budgets is None else budgets
     seeds = [seed for seed in experiment.seeds if has_reference_model(experiment, finished, seed)]
-    in_ray = runs_in_parallel(experiment, parallel, len(seeds))
     # the driver loads a seed's models to derive the budgets, or to evaluate it; a Ray task loads its seed's own
-    methods_by_seed = {seed: seed_methods(experiment, finished, seed, output) for seed in seeds if derive or not in_ray}
+    methods_by_seed = {seed: seed_methods(experiment, finished, seed, output) for seed in seeds} if derive else {}
     prepared = {}
     if derive and seeds:
         prepared = {seed: calibrate_references(experiment, methods, env_kwargs) for seed, methods in methods_by_seed.items()}
@@ -130,11 +138,17 @@ def evaluate_seeds(
     # every seed's reference meets budgets derived from every seed's calibration; another split's, not always
     settings = dict(env_kwargs=env_kwargs, budgets=chosen, check_feasible=experiment.budgets is not None or derive)
     first = next(iter(seeds), None)  # the random-action floor does not depend on the models: once
-    if in_ray:
-        return _evaluate_in_ray(experiment, finished, output, seeds, first, settings, progress_bar, address, num_cpus)
-    results = {}
-    for seed, methods in methods_by_seed.items():
+    keep = _SeedKeeping(store, experiment, finished, settings, first)
+    results = {seed: kept for seed in seeds if (kept := keep.load(seed)) is not None}
+    todo = [seed for seed in seeds if seed not in results]
+    if runs_in_parallel(experiment, parallel, len(todo)):
+        results.update(
+            _evaluate_in_ray(experiment, finished, output, todo, first, settings, progress_bar, address, num_cpus, keep)
+        )
+        todo = []
+    for seed in todo:
         devices, calibrations = prepared.get(seed, (experiment.devices, None))
+        methods = methods_by_seed[seed] if seed in methods_by_seed else seed_methods(experiment, finished, seed, output)
         results[seed] = evaluate_seed(
             experiment,
             methods,
@@ -144,7 +158,31 @@ def evaluate_seeds(
             calibrations=calibrations,
             **settings,
         )
-    return results
+        keep.save(seed, results[seed])
+    return {seed: results[seed] for seed in seeds}
+
+
+@dataclass
+class _SeedKeeping:
+    """An evaluation's :class:`~sb3_modec.compare.seed_store.SeedStore` (or none) with what its fingerprints need."""
+
+    store: Optional[SeedStore]
+    experiment: Experiment
+    finished: dict[str, TrialSpec]
+    settings: dict[str, Any]
+    first: Optional[int]
+
+    def _fingerprint(self, seed: int) -> dict[str, Any]:
+        return seed_fingerprint(self.experiment, self.finished, seed, self.settings, seed == self.first)
+
+    def load(self, seed: int) -> Optional[ConstrainedResults]:
+        """The seed's kept results, if any match."""
+        return None if self.store is None else self.store.load(seed, self._fingerprint(seed))
+
+    def save(self, seed: int, results: ConstrainedResults) -> None:
+        """Keep the seed's results."""
+        if self.store is not None:
+            self.store.save(seed, self._fingerprint(seed), results)
 
 
 def evaluate_seed(
@@ -198,8 +236,12 @@ def _evaluate_in_ray(
     progress_bar: bool,
     address: Optional[str],
     num_cpus: Optional[int],
+    keep: _SeedKeeping,
 ) -> dict[int, ConstrainedResults]:
-    """The seeds as parallel Ray tasks, one CPU each (see the module docstring); a line per seed as it finishes."""
+    """
+    The seeds as parallel Ray tasks, one CPU each (see the module docstring); a line per seed as it finishes, whose
+    results are kept then.
+    """
     import ray
 
     start = time.perf_counter()
@@ -213,6 +255,7 @@ def _evaluate_in_ray(
             done, pending = ray.wait(pending, num_returns=1)
             seed = refs[done[0]]
             results[seed] = ray.get(done[0])
+            keep.save(seed, results[seed])
             if progress_bar:
                 print(f"seed {seed} evaluated ({len(results)}/{len(seeds)}, {time.perf_counter() - start:.0f} s)", flush=True)
     finally:
