@@ -209,12 +209,16 @@ def _report(
     """The Markdown report of a comparison."""
     evaluated = sorted({seed for evaluation in evaluations for seed in evaluation.per_seed})
     reused = sorted({seed for evaluation in evaluations for seed in evaluation.reused})
-    how = "(the seeds as parallel Ray tasks)" if parallel else "(in the driver, one seed after another)"
+    if evaluated and reused == evaluated:
+        how = "(no seed evaluated now"
+    else:
+        how = "(the seeds as parallel Ray tasks" if parallel else "(in the driver, one seed after another"
     if reused:
         how += (
-            f"; the results of seeds {reused} are those an earlier invocation kept in `evaluations/` (the same code,"
-            " models, budgets and settings; `--fresh-evaluation` evaluates them again)"
+            f"; the results of seeds {reused} are those an earlier invocation kept in `evaluations/`, with the same"
+            " code, models, budgets and settings: `--fresh-evaluation` evaluates them again"
         )
+    how += ")"
     lines = [
         f"# Comparison `{experiment.name}` on {experiment.env}",
         "",
