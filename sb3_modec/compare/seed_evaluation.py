@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -138,8 +139,16 @@ def evaluate_seeds(
     # every seed's reference meets budgets derived from every seed's calibration; another split's, not always
     settings = dict(env_kwargs=env_kwargs, budgets=chosen, check_feasible=experiment.budgets is not None or derive)
     first = next(iter(seeds), None)  # the random-action floor does not depend on the models: once
-    keep = _SeedKeeping(store, experiment, finished, settings, first)
-    results = {seed: kept for seed in seeds if (kept := keep.load(seed)) is not None}
+    fingerprints: dict[int, dict[str, Any]] = {}
+    results: dict[int, ConstrainedResults] = {}
+    if store is not None:  # each seed's fingerprint once: its models are hashed for the lookup, not again to keep
+        fingerprints = {seed: seed_fingerprint(experiment, finished, seed, settings, seed == first) for seed in seeds}
+        results = {seed: kept for seed in seeds if (kept := store.load(seed, fingerprints[seed])) is not None}
+
+    def keep(seed: int, seed_results: ConstrainedResults) -> None:
+        if store is not None:
+            store.save(seed, fingerprints[seed], seed_results)
+
     todo = [seed for seed in seeds if seed not in results]
     if runs_in_parallel(experiment, parallel, len(todo)):
         results.update(
@@ -158,31 +167,8 @@ def evaluate_seeds(
             calibrations=calibrations,
             **settings,
         )
-        keep.save(seed, results[seed])
+        keep(seed, results[seed])
     return {seed: results[seed] for seed in seeds}
-
-
-@dataclass
-class _SeedKeeping:
-    """An evaluation's :class:`~sb3_modec.compare.seed_store.SeedStore` (or none) with what its fingerprints need."""
-
-    store: Optional[SeedStore]
-    experiment: Experiment
-    finished: dict[str, TrialSpec]
-    settings: dict[str, Any]
-    first: Optional[int]
-
-    def _fingerprint(self, seed: int) -> dict[str, Any]:
-        return seed_fingerprint(self.experiment, self.finished, seed, self.settings, seed == self.first)
-
-    def load(self, seed: int) -> Optional[ConstrainedResults]:
-        """The seed's kept results, if any match."""
-        return None if self.store is None else self.store.load(seed, self._fingerprint(seed))
-
-    def save(self, seed: int, results: ConstrainedResults) -> None:
-        """Keep the seed's results."""
-        if self.store is not None:
-            self.store.save(seed, self._fingerprint(seed), results)
 
 
 def evaluate_seed(
@@ -236,7 +222,7 @@ def _evaluate_in_ray(
     progress_bar: bool,
     address: Optional[str],
     num_cpus: Optional[int],
-    keep: _SeedKeeping,
+    keep: Callable[[int, ConstrainedResults], None],
 ) -> dict[int, ConstrainedResults]:
     """
     The seeds as parallel Ray tasks, one CPU each (see the module docstring); a line per seed as it finishes, whose
@@ -255,7 +241,7 @@ def _evaluate_in_ray(
             done, pending = ray.wait(pending, num_returns=1)
             seed = refs[done[0]]
             results[seed] = ray.get(done[0])
-            keep.save(seed, results[seed])
+            keep(seed, results[seed])
             if progress_bar:
                 print(f"seed {seed} evaluated ({len(results)}/{len(seeds)}, {time.perf_counter() - start:.0f} s)", flush=True)
     finally:

@@ -45,15 +45,6 @@ def package_source_hash() -> str:
     return digest.hexdigest()
 
 
-def file_hash(path: Path) -> str:
-    """SHA-1 of a file's content."""
-    digest = hashlib.sha1()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def seed_fingerprint(
     experiment: Experiment,
     finished: dict[str, TrialSpec],
@@ -71,7 +62,7 @@ def seed_fingerprint(
     :param random_reference: Whether the seed's evaluation runs the random-action floor
     """
     models = {
-        name: file_hash(Path(finished[name].folder) / MODEL_FILE)
+        name: hashlib.sha1((Path(finished[name].folder) / MODEL_FILE).read_bytes()).hexdigest()
         for spec in experiment.methods
         for training in spec.trainings
         if (name := experiment.trial_name(training, seed)) in finished
